@@ -1,0 +1,17 @@
+"""kitejax: differentiable, vectorised simulation and identification of parachute systems.
+
+kitejax respects the caller's JAX configuration: it does not switch on float64 by
+itself. Call `jax.config.update("jax_enable_x64", True)` before using it (the `kitejax`
+CLI, the experiments and the tests all do); float32 is allowed but long simulations and
+fits lose accuracy in it.
+"""
+
+from ._atomic import atomic_savefig, atomic_write_text
+from ._system_file import load_system
+from ._toml import ConfigError, load_toml
+
+# --- planar parachute-load system (1964 report) ---
+# --- 6-DOF canopies ---
+# --- identification ---
+
+__version__ = "0.1.0"

@@ -1,0 +1,29 @@
+import os
+import pathlib
+
+import jax
+import matplotlib
+import pytest
+
+matplotlib.use("Agg")
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture
+def shared_data():
+    """Path of ../shared/data (real flight logs); skips the test when it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real flight logs not present at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture
+def repo_root():
+    return ROOT
+
+
+os.environ.setdefault("MPLBACKEND", "Agg")
