@@ -7,6 +7,8 @@ fits lose accuracy in it.
 """
 
 from ._atomic import atomic_savefig, atomic_write_text
+from ._simulate import Trajectory, simulate
+from ._system import AbstractSystem, ParamRef
 from ._system_file import load_system
 from ._toml import ConfigError, load_toml
 
