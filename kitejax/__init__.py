@@ -14,6 +14,29 @@ from ._toml import ConfigError, load_toml
 
 # --- planar parachute-load system (1964 report) ---
 # --- 6-DOF canopies ---
+# frames, environment, aerodynamics
+# isort: split
+from ._frames import (
+    dcm_to_euler321,
+    dcm_to_quat,
+    dcm_to_seed_angles,
+    euler321_from_quat,
+    euler321_to_dcm,
+    quat_conjugate,
+    quat_from_euler321,
+    quat_from_seed_angles,
+    quat_kinematics,
+    quat_multiply,
+    quat_normalise,
+    quat_rotate,
+    quat_rotate_inverse,
+    quat_to_dcm,
+    seed_angle_rates,
+    seed_angles_from_quat,
+    seed_angles_to_dcm,
+    skew,
+)
+
 # --- identification ---
 
 __version__ = "0.1.0"
