@@ -16,6 +16,12 @@ from ._toml import ConfigError, load_toml
 # --- 6-DOF canopies ---
 # frames, environment, aerodynamics
 # isort: split
+from ._atmosphere import (
+    ISA,
+    AbstractAtmosphere,
+    AbstractThermodynamicAtmosphere,
+    ConstantDensity,
+)
 from ._frames import (
     dcm_to_euler321,
     dcm_to_quat,
@@ -35,6 +41,15 @@ from ._frames import (
     seed_angles_from_quat,
     seed_angles_to_dcm,
     skew,
+)
+from ._wind import (
+    AbstractWind,
+    ConstantWind,
+    LogWind,
+    NoWind,
+    PowerLawWind,
+    TabulatedWind,
+    wind_vector,
 )
 
 # --- identification ---
