@@ -22,6 +22,7 @@ from ._atmosphere import (
     AbstractThermodynamicAtmosphere,
     ConstantDensity,
 )
+from ._controls import AbstractControl, ConstantControl, ControlSchedule, NoControl
 from ._frames import (
     dcm_to_euler321,
     dcm_to_quat,
