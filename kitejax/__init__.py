@@ -13,6 +13,37 @@ from ._system_file import load_system
 from ._toml import ConfigError, load_toml
 
 # --- planar parachute-load system (1964 report) ---
+# isort: split
+from ._geometry import (
+    OZ_PER_SQYD_IN_KG_PER_M2,
+    CanopyGeometry,
+    apparent_mass,
+    apparent_moment_of_inertia,
+    canopy_surface,
+    canopy_volume,
+    cloth_mass,
+    enclosed_air_mass,
+    ribless_guide_surface,
+)
+from ._planar import PLANAR_PARAMETER_NAMES, PlanarParachuteLoad
+from ._planar_stability import (
+    Equilibrium,
+    ModalResponse,
+    RouthCriteria,
+    characteristic_matrix,
+    equilibrium,
+    frequency_coefficients,
+    frequency_roots,
+    hand_linearisation,
+    linearise,
+    modal_response,
+    routh_criteria,
+    routh_hurwitz_closed_form,
+    simplified_frequency_coefficients,
+    speed_mode,
+    stability_summary,
+)
+
 # --- 6-DOF canopies ---
 # frames, environment, aerodynamics
 # isort: split
