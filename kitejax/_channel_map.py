@@ -71,6 +71,7 @@ __all__ = [
     "load_log",
     "parse_channel_map",
     "read_csv_log",
+    "read_csv_text",
     "unit_factor",
 ]
 
@@ -606,12 +607,15 @@ class _Table:
         return out
 
 
-def _read_table(path: str, delimiter: str, comment: str) -> _Table:
+def _read_file(path: str) -> str:
     try:
         with open(path, encoding="utf-8", newline="") as f:
-            text = f.read()
+            return f.read()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read file: {e.strerror}") from None
+
+
+def _read_table(path: str, text: str, delimiter: str, comment: str) -> _Table:
     reader = csv.reader(io.StringIO(text), delimiter=delimiter)
     header = None
     rows: list[list[str]] = []
@@ -711,14 +715,22 @@ def read_csv_log(
     missing columns, non-numeric cells, non-monotonic or duplicate time stamps (with
     the CSV lines), channels that are all NaN, and filters that keep nothing.
     """
+    path = os.fspath(csv_path)
+    return read_csv_text(_read_file(path), path, channel_map)
+
+
+def read_csv_text(
+    text: str, path: str, channel_map: ChannelMap | TomlDoc | str | os.PathLike
+) -> FlightLog:
+    """As [`read_csv_log`][] for CSV text already in memory (`path` names it in
+    messages)."""
     if isinstance(channel_map, TomlDoc):
         cmap = parse_channel_map(channel_map)
     elif isinstance(channel_map, ChannelMap):
         cmap = channel_map
     else:
         cmap = load_channel_map(channel_map)
-    path = os.fspath(csv_path)
-    table = _read_table(path, cmap.delimiter, cmap.comment)
+    table = _read_table(path, text, cmap.delimiter, cmap.comment)
     # check every referenced column exists before anything else (one clear message)
     missing = []
     for spec in cmap.channels:

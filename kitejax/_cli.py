@@ -61,6 +61,13 @@ def _build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--out", default=None, help="output folder")
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
+
+    md = sub.add_parser("make-drop", help="virtual drop test: simulate and record a log")
+    md.add_argument("system", help="system file (TOML) with its initial state")
+    md.add_argument("--out", required=True, help="output folder")
+    md.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
+    md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
     return p
 
 
@@ -76,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
             from ._identify_cli import fit_command
 
             return int(fit_command(args) or 0)
+        if args.command == "make-drop":
+            from ._virtual_cli import make_drop_command
+
+            return int(make_drop_command(args) or 0)
         return _system_command(args.command, args)
     except ConfigError as e:
         print(f"kitejax: error: {e}", file=sys.stderr)
