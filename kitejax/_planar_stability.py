@@ -347,7 +347,9 @@ class ModalResponse(NamedTuple):
 
     def _modes(self, tau: ArrayLike) -> Complex[Array, "*batch 3"]:
         tau = jnp.asarray(tau)
-        return jnp.exp(tau[..., None] * self.roots)
+        # Explicit broadcasting (callers may run with jax_numpy_rank_promotion="raise").
+        roots = self.roots.reshape((1,) * tau.ndim + (3,))
+        return jnp.exp(tau[..., None] * roots)
 
     def alpha(self, tau: ArrayLike) -> Float[Array, " *batch"]:
         """`alpha(tau)` (rad)."""
