@@ -47,6 +47,20 @@ from ._planar_stability import (
 # --- 6-DOF canopies ---
 # frames, environment, aerodynamics
 # isort: split
+from ._aero import (
+    AbstractCanopyAero,
+    AbstractLinearCanopyAero,
+    AxisymmetricAero,
+    PolynomialAero,
+    PolynomialCoefficient,
+    monomial_name,
+    parse_monomial,
+    seed_angles,
+    seed_beta_domain_ok,
+    seed_main_canopy_aero,
+    smooth_sideslip,
+    total_angle_of_attack,
+)
 from ._atmosphere import (
     ISA,
     AbstractAtmosphere,
