@@ -411,6 +411,24 @@ def _map_text(suite: SensorSuite, specs: Sequence[SensorSpec], columns) -> str:
 
 
 @eqx.filter_jit
+def _simulate_jit(system, y0, t0, t1, ts, controls, jump_ts, *, rtol, atol, max_steps):
+    # One jit around the whole truth run: `simulate` builds a fresh closure per call,
+    # so without it every virtual log would recompile the solver.
+    return simulate(
+        system,
+        y0,
+        t0,
+        t1,
+        ts=ts,
+        controls=controls,
+        rtol=rtol,
+        atol=atol,
+        jump_ts=jump_ts,
+        max_steps=max_steps,
+    )
+
+
+@eqx.filter_jit
 def _evaluate(measurement, system, ts, ys, controls):
     return jax.vmap(lambda t, y: measurement(system, t, y, controls))(ts, ys)
 
@@ -430,6 +448,7 @@ def make_virtual_log(
     description: str = "",
     rtol: float = 1e-9,
     atol: float = 1e-11,
+    keep_clean: bool = False,
 ) -> tuple[FlightLog, dict[str, Any]]:
     """Simulate a system and record it with virtual sensors.
 
@@ -445,6 +464,8 @@ def make_virtual_log(
       (when `system_toml` is given) and `README.md` there (each atomically).
     - `command`: the command that regenerates the folder (for its README).
     - `rtol`, `atol`: integration tolerances of the truth simulation.
+    - `keep_clean`: also return (not write) the noise-free measurements as
+      `truth["clean"][name] = (model_times, values)` (for checking noise statistics).
 
     **Returns:** `(log, truth)`: the [`FlightLog`][] exactly as it reads back from the
     written CSV, and the truth dictionary written to `truth.json`.
@@ -473,16 +494,16 @@ def make_virtual_log(
     ts = jnp.asarray(all_model / _GRID, dtype=dtype)
     ts = jnp.clip(ts, t0, t1)
     max_steps = int(max(16_384, 200 * (t1 - t0)))
-    traj = simulate(
+    traj = _simulate_jit(
         system,
         y0,
-        t0,
-        t1,
-        ts=ts,
-        controls=controls,
+        jnp.asarray(t0, dtype),
+        jnp.asarray(t1, dtype),
+        ts,
+        controls,
+        jump_ts,
         rtol=rtol,
         atol=atol,
-        jump_ts=jump_ts,
         max_steps=max_steps,
     )
     if not bool(traj.success):
@@ -502,6 +523,7 @@ def make_virtual_log(
     truth_sensors: dict[str, Any] = {}
     measurement_truth: dict[str, float] = {}
     kept_specs = []
+    clean_values: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for spec, ss in zip(suite.sensors, streams, strict=True):
         rng = np.random.default_rng(ss)
         idx = np.searchsorted(all_model, model_us[spec.name])
@@ -567,6 +589,8 @@ def make_virtual_log(
             "n_samples": int(st.shape[0]),
             "n_gap_samples": int(gap.sum()),
         }
+        if keep_clean:
+            clean_values[spec.name] = (t_model, clean)
         for i in range(d):
             measurement_truth[f"{spec.name}.bias[{i}]"] = float(bias[i])
         kept_specs.append(spec)
@@ -618,6 +642,8 @@ def make_virtual_log(
         atomic_write_text(os.path.join(out_dir, "log.csv"), csv_text)
         atomic_write_text(os.path.join(out_dir, "README.md"), _readme(truth, log))
         log.meta["truth"] = os.path.join(out_dir, "truth.json")
+    if keep_clean:
+        truth["clean"] = clean_values
     return log, truth
 
 
