@@ -99,5 +99,45 @@ from ._wind import (
 )
 
 # --- identification ---
+# data and measurement
+# isort: split
+from ._channel_map import (
+    UNITS,
+    ChannelMap,
+    lla_to_ned,
+    load_channel_map,
+    load_log,
+    read_csv_log,
+)
+from ._flightlog import KINDS, Channel, FlightLog, SensorPlacement
+from ._log_presets import (
+    kitepower_log,
+    kitepower_map_text,
+    telemega_log,
+    telemega_map_text,
+    write_preset_map,
+)
+from ._measurement import (
+    AbstractMeasurement,
+    AccelerationNED,
+    AngularRate,
+    Attitude,
+    BaroAltitude,
+    ControlMeasurement,
+    GnssPosition,
+    GnssVelocity,
+    OutputMeasurement,
+    SpecificForce,
+    StaticPressure,
+    measurement_for,
+)
+from ._virtual import (
+    SENSOR_PRESETS,
+    SensorSpec,
+    SensorSuite,
+    load_sensors,
+    make_virtual_log,
+    parse_sensors,
+)
 
 __version__ = "0.1.0"

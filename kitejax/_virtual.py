@@ -54,6 +54,7 @@ from ._toml import Section, TomlDoc, load_toml, loads_toml
 __all__ = [
     "SENSOR_PRESETS",
     "SensorSpec",
+    "SensorSuite",
     "load_sensors",
     "make_virtual_log",
     "parse_sensors",
