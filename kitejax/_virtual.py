@@ -259,6 +259,7 @@ class SensorSuite:
     ground_altitude_msl: float = 0.0
     source: str = ""
     meta: dict = field(default_factory=dict)
+    scenario: Section | None = None
 
 
 def parse_sensors(doc: TomlDoc) -> SensorSuite:
@@ -270,7 +271,9 @@ def parse_sensors(doc: TomlDoc) -> SensorSuite:
     `bias_sigma`, `markov_sigma`, `markov_tau`, `latency`, `quantum`, `gap_rate`,
     `gap_length`, `units` (for `output:` kinds), `dim` (size of an `output:` kind) and
     a `[sensors.<name>.sensor]` placement (`body`, `position`, `euler321_deg` or
-    `orientation`). A table with a preset sensor's name replaces that sensor.
+    `orientation`). A table with a preset sensor's name replaces that sensor. An
+    optional `[scenario]` table (release state, controls, end time) is kept unparsed
+    for `kitejax make-drop`.
 
     **Raises:** [`ConfigError`][] naming file:line and key.
     """
@@ -298,10 +301,19 @@ def parse_sensors(doc: TomlDoc) -> SensorSuite:
     for name in sens.keys():
         sensors[name] = _parse_sensor_table(name, sens.sub(name))
     sens.finish()
+    # [scenario] (release state, controls, end time) is read by `kitejax make-drop`
+    scenario = root.sub("scenario") if "scenario" in root else None
+    if scenario is None:
+        root.get_any("scenario", None)
     root.finish()
     if not sensors:
         raise doc.error("no sensors: give presets = [...] or [sensors.<name>] tables")
-    return SensorSuite(tuple(sensors.values()), ground_altitude_msl=h0, source=doc.path)
+    return SensorSuite(
+        tuple(sensors.values()),
+        ground_altitude_msl=h0,
+        source=doc.path,
+        scenario=scenario,
+    )
 
 
 def load_sensors(

@@ -1,10 +1,13 @@
 """`kitejax make-drop SYSTEM --out DIR [--seed N] [--t1 T] [--sensors FILE]`.
 
-Simulates the system file's own scenario (initial state, controls and end time, as
-`kitejax simulate` reads them) and records it with virtual sensors
-(`kitejax._virtual.make_virtual_log`). Default sensors: the presets `gnss-10hz`,
-`imu-100hz` and `baro-20hz` (rigid-body systems); systems without rigid-body outputs
-(the planar system) need a `--sensors` file with `output:` channels.
+Simulates a scenario and records it with virtual sensors
+(`kitejax._virtual.make_virtual_log`). The scenario (release state, controls, end time)
+is the sensor file's `[scenario]` table if it has one (rigid-body systems with
+`initial_state`, such as the canopy with payload), else the system file's own (the
+planar system's `[initial]` and `[simulation]`). `--t1` overrides the end time.
+Default sensors: the presets `gnss-10hz`, `imu-100hz` and `baro-20hz` (rigid-body
+systems); systems without rigid-body outputs (the planar system) need a `--sensors` file
+with `output:` channels.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Any
 
 from ._atomic import check_not_input
 from ._system_file import load_system, system_kind
-from ._toml import ConfigError, TomlDoc, load_toml
+from ._toml import ConfigError, Section, TomlDoc, load_toml
 
 __all__ = ["make_drop_command", "scenario_from_doc"]
 
@@ -47,11 +50,73 @@ def _canopy_scenario(system, doc: TomlDoc):
     reader = getattr(_canopy_io, "read_scenario", None)
     if reader is None:
         raise ConfigError(
-            f"{doc.path}: this kitejax build cannot read the canopy scenario "
-            f"(kitejax._canopy_io.read_scenario is missing)"
+            f"{doc.path}: give the release state and controls in a [scenario] table "
+            f"of the --sensors file (see README, virtual drop tests)"
         )
     sc = reader(system, doc)
     return sc.y0, float(getattr(sc, "t0", 0.0)), sc.t1, sc.controls
+
+
+def _rigid_scenario(system, sec: Section):
+    """`[scenario]` of a sensor file for rigid-body systems with `initial_state`:
+    `position_ned` (m), `seed_angles_deg` or `euler321_deg`, `v_body` or
+    `velocity_ned` (m/s), `omega_body_deg` (deg/s), `t1` (s) and
+    `[scenario.controls]` with breakpoints `t`, `delta`, `delta_delta` and
+    `interpolation` ("previous": steps, default; or "linear")."""
+    import numpy as np
+
+    from ._controls import ControlSchedule
+
+    init = getattr(system, "initial_state", None)
+    if init is None:
+        raise sec.error(
+            f"[scenario] needs a rigid-body system with initial_state(); "
+            f"{type(system).__name__} takes its initial state from its system file"
+        )
+    pos = sec.get_floats("position_ned", [0.0, 0.0, -1000.0], length=3)
+    if "seed_angles_deg" in sec and "euler321_deg" in sec:
+        raise sec.error("give seed_angles_deg or euler321_deg, not both")
+    kw: dict[str, Any] = {}
+    if "euler321_deg" in sec:
+        kw["euler321"] = np.radians(sec.get_floats("euler321_deg", length=3))
+        sec.get_any("seed_angles_deg", None)
+    else:
+        kw["seed_angles"] = np.radians(
+            sec.get_floats("seed_angles_deg", [0.0, 0.0, 0.0], length=3)
+        )
+        sec.get_any("euler321_deg", None)
+    if "v_body" in sec and "velocity_ned" in sec:
+        raise sec.error("give v_body or velocity_ned, not both")
+    if "v_body" in sec:
+        kw["v_body"] = sec.get_floats("v_body", length=3)
+    if "velocity_ned" in sec:
+        kw["velocity_ned"] = sec.get_floats("velocity_ned", length=3)
+    sec.get_any("v_body", None)
+    sec.get_any("velocity_ned", None)
+    kw["omega_body"] = np.radians(
+        sec.get_floats("omega_body_deg", [0.0, 0.0, 0.0], length=3)
+    )
+    t1 = sec.get_float("t1", None, positive=True)
+    controls = None
+    if "controls" in sec:
+        c = sec.sub("controls")
+        ts = c.get_floats("t")
+        delta = c.get_floats("delta", length=len(ts))
+        dd = c.get_floats("delta_delta", [0.0] * len(ts), length=len(ts))
+        interp = c.get_str("interpolation", "previous", choices=("previous", "linear"))
+        c.finish()
+        try:
+            controls = ControlSchedule(ts, delta, dd, interpolation=interp)
+        except ValueError as e:
+            raise c.error(str(e)) from None
+    else:
+        sec.get_any("controls", None)
+    sec.finish()
+    try:
+        y0 = init(pos, **kw)
+    except ValueError as e:
+        raise sec.error(str(e)) from None
+    return y0, 0.0, t1, controls
 
 
 _SCENARIOS = {
@@ -93,7 +158,11 @@ def make_drop_command(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
     doc = load_toml(args.system)
     system = load_system(doc)
-    y0, t0, t1, controls = scenario_from_doc(system, doc)
+    sensors = load_sensors(args.sensors)
+    if sensors.scenario is not None:
+        y0, t0, t1, controls = _rigid_scenario(system, sensors.scenario)
+    else:
+        y0, t0, t1, controls = scenario_from_doc(system, doc)
     if args.t1 is not None:
         t1 = float(args.t1)
     if t1 is None or not math.isfinite(t1) or not t1 > t0:
@@ -107,7 +176,6 @@ def make_drop_command(args: argparse.Namespace) -> int:
         for f in ("log.csv", "map.toml", "truth.json", "system.toml", "README.md")
     ]
     check_not_input(outs, inputs)
-    sensors = load_sensors(args.sensors)
     with open(args.system, encoding="utf-8") as f:
         system_text = f.read()
     command = _command_line(args)
