@@ -74,7 +74,11 @@ def _si_dict(system):
     return {k: float(v) for k, v in system.to_si().items()}
 
 
-# One compiled simulation shared by the tests (rtol traced: no recompiles).
+# One compiled simulation shared by the tests (rtol traced: no recompiles), on one grid
+# of dimensionless times.
+TAU = np.linspace(0.0, 60.0, 61)
+
+
 @eqx.filter_jit
 def _theta_history(system, y0, ts, rtol):
     traj = kj.simulate(system, y0, ts[0], ts[-1], ts=ts, rtol=rtol, atol=1e-3 * rtol)
@@ -191,8 +195,8 @@ def test_outputs(si):
 def test_agrees_with_scipy_dop853_and_converges(si):
     """Same equations, independent right-hand side, scipy's DOP853 at rtol 1e-12."""
     p = _si_dict(si)
-    t1 = 30.0 * p["time_scale"]  # tau = 30, the span of Table 1
-    ts = np.linspace(0.0, t1, 31)
+    ts = TAU * p["time_scale"]  # tau = 0..60 (same grid as below: one compilation)
+    t1 = ts[-1]
     y0 = np.asarray(si.initial_state(np.radians(10.0)))
     ref = solve_ivp(
         rhs_si_numpy,
@@ -283,33 +287,32 @@ def _unit_params(p):
 
 # ------------------------------------------------------------------ linear vs nonlinear
 
-TAU = np.linspace(0.0, 60.0, 61)
-
 
 def _nonlinear_minus_linear(system, amplitude_deg):
     y0 = system.initial_state(np.radians(amplitude_deg))
-    ys, ok = _theta_history(system, y0, jnp.asarray(TAU), jnp.asarray(1e-11))
+    ts = jnp.asarray(TAU) * system.time_scale()
+    ys, ok = _theta_history(system, y0, ts, jnp.asarray(1e-11))
     assert bool(ok)
     modal = kj.modal_response(system, np.radians(amplitude_deg))
     return np.asarray(ys[:, 3]) - np.asarray(modal.theta(TAU))
 
 
-def test_small_amplitude_follows_linear_closed_form(dimless):
+def test_small_amplitude_follows_linear_closed_form(si):
     """The nonlinear remainder of eqs 22-24 about the equilibrium is odd in the
     amplitude eps (mirror symmetry y -> -y), and the speed perturbation it excites is
     O(eps^2), so nonlinear minus linear is O(eps^3) absolute, O(eps^2) relative.
     At 0.5 deg (eps = 8.7e-3 rad) that bounds it at a few 1e-5 of the amplitude; we
     check the bound (2e-4 of the amplitude, solver error being ~1e-10) and the cubic
     scaling itself: halving the amplitude divides the difference by 8."""
-    d1 = _nonlinear_minus_linear(dimless, 1.0)
-    d05 = _nonlinear_minus_linear(dimless, 0.5)
+    d1 = _nonlinear_minus_linear(si, 1.0)
+    d05 = _nonlinear_minus_linear(si, 0.5)
     rel05 = np.max(np.abs(d05)) / np.radians(0.5)
     assert rel05 < 2e-4, rel05
     ratio = np.max(np.abs(d1)) / np.max(np.abs(d05))
     assert 7.0 < ratio < 9.0, ratio
     # At the report's 10 deg the difference is larger but still small (reported in the
     # README and the experiment): measured about 1.3e-3 of the amplitude.
-    d10 = _nonlinear_minus_linear(dimless, 10.0)
+    d10 = _nonlinear_minus_linear(si, 10.0)
     rel10 = np.max(np.abs(d10)) / np.radians(10.0)
     print(
         f"max |nonlinear - linear| / amplitude: 0.5 deg {rel05:.3g}, "
@@ -348,20 +351,20 @@ _loss_jacfwd = eqx.filter_jit(jax.jacfwd(lambda v, s: _loss(s, v, "forward")))
 
 
 def test_trajectory_gradients_match_central_differences(si):
-    """Reverse mode (recursive checkpointing) and forward mode (diffrax.ForwardMode,
-    as the identification uses) against central differences of the same loss. The
-    parameters enter through with_parameters, C_T also through v0 = sqrt(2 W/(C_T ...))
-    since the system is in SI."""
+    """Reverse mode (recursive checkpointing) and jax.jacfwd through
+    diffrax.ForwardMode (as the identification uses it) against central differences
+    of the same loss. The parameters enter through with_parameters, C_T also through
+    v0 = sqrt(2 W / (C_T rho pi r^2)) since the system is in SI."""
     x0 = si.get_parameters(FREE)
     _, g_rev = _loss_and_grad(x0, si)
     g_rev = np.asarray(g_rev)
     g_fwd = np.asarray(_loss_jacfwd(x0, si))
+    eye = jnp.eye(len(FREE))
     fd = np.zeros(len(FREE))
     for i in range(len(FREE)):
         h = 1e-5 * abs(float(x0[i]))
-        e = jnp.zeros(len(FREE)).at[i].set(h)
-        f_plus = float(_loss_and_grad(x0 + e, si)[0])
-        f_minus = float(_loss_and_grad(x0 - e, si)[0])
+        f_plus = float(_loss_and_grad(x0 + h * eye[i], si)[0])
+        f_minus = float(_loss_and_grad(x0 - h * eye[i], si)[0])
         fd[i] = (f_plus - f_minus) / (2 * h)
     np.testing.assert_allclose(g_rev, fd, rtol=2e-5)
     np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-8)

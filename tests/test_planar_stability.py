@@ -38,6 +38,15 @@ def seed():
 _jac = jax.jit(lambda s: kj.linearise(s, dimensionless=True))
 _hand = jax.jit(lambda s: kj.hand_linearisation(s, dimensionless=True))
 _coeffs = jax.jit(kj.frequency_coefficients)
+_jac_si = jax.jit(kj.linearise)
+_hand_si = jax.jit(kj.hand_linearisation)
+
+
+@jax.jit
+def _routh(system):
+    coeffs = kj.frequency_coefficients(system)
+    routh = kj.routh_criteria(coeffs)
+    return routh.stable, kj.routh_hurwitz_closed_form(system), kj.speed_mode(system)
 
 
 def _sorted(z):
@@ -47,8 +56,8 @@ def _sorted(z):
 
 def test_jacfwd_equals_hand_coefficients(seed):
     for system in (seed, seed.with_scales(**SCALES)):
-        jac = np.asarray(kj.linearise(system))
-        hand = np.asarray(kj.hand_linearisation(system))
+        jac = np.asarray(_jac_si(system))
+        hand = np.asarray(_hand_si(system))
         np.testing.assert_allclose(jac, hand, rtol=1e-12, atol=1e-14 * np.abs(hand).max())
 
 
@@ -114,22 +123,21 @@ def test_routh_verdict_matches_eigenvalues_on_random_systems():
         roots = np.roots(coeffs)
         lateral = np.linalg.eigvals(jac)
         # Drop the speed mode (eq 40; always stable), compare the rest to the roots.
-        speed = float(kj.speed_mode(system))
+        stable, hurwitz, speed = map(np.asarray, _routh(system))
         lateral = np.delete(lateral, np.argmin(np.abs(lateral - speed)))
         scale = max(1.0, np.abs(roots).max())
         np.testing.assert_allclose(_sorted(lateral), _sorted(roots), atol=1e-7 * scale)
         max_re = roots.real.max()
         # Skip systems on the stability boundary, where the sign is round-off.
         assume(abs(max_re) > 1e-9 * scale)
-        routh = kj.routh_criteria(coeffs)
-        assert bool(routh.stable) == (max_re < 0), (p, coeffs, roots)
+        assert bool(stable) == (max_re < 0), (p, coeffs, roots)
         np.testing.assert_allclose(
-            float(kj.routh_hurwitz_closed_form(system)),
+            float(hurwitz),
             coeffs[1] * coeffs[2] - coeffs[0] * coeffs[3],
             rtol=1e-9,
             atol=1e-12,
         )
-        verdicts.append(bool(routh.stable))
+        verdicts.append(bool(stable))
 
     check()
     assert any(verdicts) and not all(verdicts), verdicts
@@ -223,3 +231,25 @@ def test_table1_against_closed_form(seed):
     ok = np.array([t not in bad for t in tau])
     assert np.all(diff[ok] < 0.02), dict(zip(tau[ok], diff[ok], strict=True))
     assert np.all(diff[~ok] > 0.1)
+
+
+def test_vmap_over_parameter_sets_equals_loop(seed):
+    """Batched stability analysis (jax.vmap over named parameter vectors) equals a
+    Python loop over the same systems."""
+    names = ("dCN_dalpha", "C_T", "m_ay", "I_a")
+    rng = np.random.default_rng(3)
+    base = np.asarray(seed.get_parameters(names))
+    batch = base * rng.uniform(0.7, 1.3, size=(5, 4))
+
+    def analyse(values):
+        system = seed.with_parameters(names, values)
+        coeffs = kj.frequency_coefficients(system)
+        return kj.linearise(system), coeffs, kj.routh_criteria(coeffs).margin
+
+    jac_b, coeffs_b, margin_b = jax.jit(jax.vmap(analyse))(jnp.asarray(batch))
+    one = jax.jit(analyse)
+    for i, values in enumerate(batch):
+        jac, coeffs, margin = one(jnp.asarray(values))
+        np.testing.assert_allclose(jac_b[i], jac, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(coeffs_b[i], coeffs, rtol=1e-13)
+        np.testing.assert_allclose(margin_b[i], margin, rtol=1e-12)
