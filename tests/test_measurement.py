@@ -93,6 +93,15 @@ C_SENSOR = np.asarray(euler321_to_dcm(0.3, 0.2, -0.5))
 PLACE = SensorPlacement(position=R_LEVER, orientation=C_SENSOR)
 
 
+N_TS = 45
+
+
+@eqx.filter_jit
+def _sim(system, y0, ts):
+    """One compiled accurate run for every test here (same shapes, same structure)."""
+    return simulate(system, y0, 0.0, 3.0, ts=ts, rtol=1e-12, atol=1e-12)
+
+
 def _channel(kind, d=None, sensor=PLACE, name=None, **kw):
     d = KINDS.get(kind, d)
     return Channel(
@@ -115,7 +124,8 @@ def trajectory():
     h = 1e-3
     # 9 five-point stencils (spacing h) 0.25 s apart: sorting keeps their layout
     ts = np.sort((np.linspace(0.0, 2.0, 9)[:, None] + h * np.arange(-2, 3)).ravel() + 0.5)
-    traj = simulate(SYSTEM, Y0, 0.0, 3.0, ts=ts, rtol=1e-12, atol=1e-12)
+    assert ts.shape == (N_TS,)
+    traj = _sim(SYSTEM, Y0, jnp.asarray(ts))
     return h, traj.ts.reshape(9, 5), traj.ys.reshape(9, 5, 13)
 
 
@@ -173,7 +183,7 @@ def test_rotating_body_gyro_and_attitude_closed_form():
     q0 = np.asarray(quat_from_euler321(0.2, 0.1, -0.4))
     y0 = jnp.concatenate([jnp.zeros(3), q0, jnp.zeros(3), w])
     t = 2.1
-    y = simulate(sym, y0, 0.0, t, ts=jnp.array([t]), rtol=1e-12, atol=1e-12).ys[0]
+    y = _sim(sym, y0, jnp.linspace(0.1, t, N_TS)).ys[-1]
     half = np.linalg.norm(w) * t / 2
     q_exact = np.asarray(quat_multiply(q0, np.r_[np.cos(half), np.sin(half) * w / 1.3]))
     gyro = measurement_for(_channel("angular_rate"), sym)
@@ -245,13 +255,12 @@ def test_time_offset_first_order_vs_shifted_simulation():
     assert "velocity_ned.dt" in m.parameter_refs(lambda r: r)
     m0 = measurement_for(ch, SYSTEM)
     t, dt = 0.7, 2e-3
-    traj = simulate(
-        SYSTEM, Y0, 0.0, 1.0, ts=jnp.array([t, t + dt]), rtol=1e-12, atol=1e-12
-    )
-    exact = np.asarray(m0(SYSTEM, t + dt, traj.ys[1], None))
-    base = np.asarray(m0(SYSTEM, t, traj.ys[0], None))
+    ts = jnp.concatenate([jnp.linspace(0.1, 0.6, N_TS - 2), jnp.array([t, t + dt])])
+    ys = _sim(SYSTEM, Y0, ts).ys[-2:]
+    exact = np.asarray(m0(SYSTEM, t + dt, ys[1], None))
+    base = np.asarray(m0(SYSTEM, t, ys[0], None))
     shifted = eqx.tree_at(lambda x: x.dt, m, jnp.asarray(dt))
-    approx = np.asarray(shifted(SYSTEM, t, traj.ys[0], None))
+    approx = np.asarray(shifted(SYSTEM, t, ys[0], None))
     assert np.linalg.norm(exact - base) > 1e-3
     assert np.linalg.norm(approx - exact) < 0.02 * np.linalg.norm(exact - base)
 
