@@ -80,6 +80,7 @@ TAU = np.linspace(0.0, 60.0, 61)
 
 
 @eqx.filter_jit
+@eqx.debug.assert_max_traces(max_traces=1)
 def _theta_history(system, y0, ts, rtol):
     traj = kj.simulate(system, y0, ts[0], ts[-1], ts=ts, rtol=rtol, atol=1e-3 * rtol)
     return traj.ys, traj.success
