@@ -191,27 +191,29 @@ def dcm_to_quat(R: Float[ArrayLike, "3 3"]) -> Quat:
     **Returns:** the unit quaternion `q` with `quat_to_dcm(q) == R` and `q[0] >= 0`.
     """
     R = jnp.asarray(R)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    d = jnp.stack([tr, R[0, 0], R[1, 1], R[2, 2]])
-    k = jnp.argmax(d)
-    # 4 |component| for each candidate pivot; at least 1 for the chosen one.
-    s = 2.0 * _safe_sqrt(jnp.maximum(1.0 + 2.0 * d - tr, 0.0))
-    s = jnp.where(s > 0.0, s, 1.0)
+    r00, r11, r22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = r00 + r11 + r22
     a = R[2, 1] - R[1, 2]
     b = R[0, 2] - R[2, 0]
     c = R[1, 0] - R[0, 1]
     e = R[0, 1] + R[1, 0]
     f = R[0, 2] + R[2, 0]
     g = R[1, 2] + R[2, 1]
-    cands = jnp.stack(
-        [
-            jnp.stack([0.25 * s[0], a / s[0], b / s[0], c / s[0]]),
-            jnp.stack([a / s[1], 0.25 * s[1], e / s[1], f / s[1]]),
-            jnp.stack([b / s[2], e / s[2], 0.25 * s[2], g / s[2]]),
-            jnp.stack([c / s[3], f / s[3], g / s[3], 0.25 * s[3]]),
-        ]
-    )
-    q = cands[k]
+
+    def pivot(d):
+        # 4 |component| of the pivot component; >= 1 when it is the largest one, so
+        # the clamp only guards the branches that are not selected.
+        return 2.0 * jnp.sqrt(jnp.maximum(1.0 + 2.0 * d - tr, 0.25))
+
+    s0, s1, s2, s3 = pivot(tr), pivot(r00), pivot(r11), pivot(r22)
+    q0 = jnp.stack([0.25 * s0, a / s0, b / s0, c / s0])
+    q1 = jnp.stack([a / s1, 0.25 * s1, e / s1, f / s1])
+    q2 = jnp.stack([b / s2, e / s2, 0.25 * s2, g / s2])
+    q3 = jnp.stack([c / s3, f / s3, g / s3, 0.25 * s3])
+    use0 = (tr >= r00) & (tr >= r11) & (tr >= r22)
+    use1 = (r00 >= r11) & (r00 >= r22)
+    use2 = r11 >= r22
+    q = jnp.where(use0, q0, jnp.where(use1, q1, jnp.where(use2, q2, q3)))
     q = jnp.where(q[0] < 0.0, -q, q)
     return q / jnp.linalg.norm(q)
 

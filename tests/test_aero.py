@@ -31,6 +31,17 @@ OMEGA = np.array([0.15, -0.3, 0.25])
 RHO = 1.2
 
 
+def _compiled_method(method):
+    # One compile per model structure; numbers are passed as arrays (filter_jit treats
+    # Python floats as static and would recompile for each value).
+    f = eqx.filter_jit(lambda m, *args: getattr(m, method)(*args))
+    return lambda m, *args: f(m, *(jnp.asarray(a, dtype=float) for a in args))
+
+
+j_coeffs = _compiled_method("coefficients")
+j_wrench = _compiled_method("wrench")
+
+
 def angles_vec(v):
     a, b = seed_angles(v)
     return jnp.stack([a, b, smooth_sideslip(v), total_angle_of_attack(v)])
@@ -192,7 +203,7 @@ def test_seed_preset_structure_and_values(seed_aero):
     np.testing.assert_allclose(seed_aero.L, np.sqrt(4 * 22.0 / np.pi))
     for v, d, dd in [(GLIDE, 0.3, 0.1), (np.array([6.0, 2.0, 1.5]), 0.8, -0.4)]:
         np.testing.assert_allclose(
-            seed_aero.coefficients(v, d, dd),
+            j_coeffs(seed_aero, v, d, dd),
             seed_reference(v, d, dd),
             rtol=1e-12,
             atol=1e-14,
@@ -262,7 +273,7 @@ def wrench_ref(model, v_rel, omega, rho, d, dd, coeffs_fn):
 
 
 def test_wrench_matches_definition(seed_aero):
-    F, M = seed_aero.wrench(GLIDE, OMEGA, RHO, 0.3, 0.1)
+    F, M = j_wrench(seed_aero, GLIDE, OMEGA, RHO, 0.3, 0.1)
     v_D = GLIDE + np.cross(OMEGA, [-3.1, 0, 0])
     F_ref, M_ref = wrench_ref(seed_aero, GLIDE, OMEGA, RHO, 0.3, 0.1, seed_reference)
     assert bool(seed_beta_domain_ok(v_D))
@@ -273,7 +284,7 @@ def test_wrench_matches_definition(seed_aero):
 def test_axial_flow_force_is_drag_along_minus_x():
     ax = AxisymmetricAero(4.0, [0.8, 0.3, -0.2], [0.5, 0.1], [0.3], r_D=[-2.0, 0, 0])
     V = 9.0
-    F, M = ax.wrench(np.array([V, 0, 0]), np.zeros(3), RHO, 0.0, 0.0)
+    F, M = j_wrench(ax, np.array([V, 0, 0]), np.zeros(3), RHO, 0.0, 0.0)
     q = 0.5 * RHO * V**2
     np.testing.assert_allclose(F, [-q * 4.0 * 0.8, 0, 0], atol=1e-12)
     np.testing.assert_allclose(M, 0.0, atol=1e-12)
@@ -303,7 +314,7 @@ def test_axisymmetric_coefficients_vs_angle_formula(ax_aero, a, phi):
     V = 11.0
     v = V * np.array([np.cos(a), np.sin(a) * np.cos(phi), np.sin(a) * np.sin(phi)])
     np.testing.assert_allclose(
-        ax_aero.coefficients(v, 0.0, 0.0),
+        j_coeffs(ax_aero, v, 0.0, 0.0),
         axisym_reference(a, phi, AX_T, AX_N, AX_M),
         atol=1e-12,
     )
@@ -318,8 +329,8 @@ def rot_x(phi):
 def test_axisymmetric_invariance_about_axis(ax_aero, phi):
     Rx = rot_x(phi)
     v = np.array([8.0, 2.0, -1.0])
-    F, M = ax_aero.wrench(v, OMEGA, RHO, 0.0, 0.0)
-    F2, M2 = ax_aero.wrench(Rx @ v, Rx @ OMEGA, RHO, 0.0, 0.0)
+    F, M = j_wrench(ax_aero, v, OMEGA, RHO, 0.0, 0.0)
+    F2, M2 = j_wrench(ax_aero, Rx @ v, Rx @ OMEGA, RHO, 0.0, 0.0)
     np.testing.assert_allclose(F2, Rx @ np.asarray(F), atol=1e-11)
     np.testing.assert_allclose(M2, Rx @ np.asarray(M), atol=1e-11)
 
@@ -329,8 +340,8 @@ def test_axisymmetric_sign_conventions(ax_aero):
     # turns x towards +y, i.e. towards the relative flow direction.
     a = 0.3
     v = 10.0 * np.array([np.cos(a), np.sin(a), 0.0])
-    C = np.asarray(ax_aero.coefficients(v, 0.0, 0.0))
-    F, _ = ax_aero.wrench(v, np.zeros(3), RHO, 0.0, 0.0)
+    C = np.asarray(j_coeffs(ax_aero, v, 0.0, 0.0))
+    F, _ = j_wrench(ax_aero, v, np.zeros(3), RHO, 0.0, 0.0)
     assert C[1] > 0 and float(F[1]) < 0
     assert C[5] > 0 and abs(C[4]) < 1e-15
 
@@ -339,7 +350,7 @@ def test_plain_drag():
     pd = AxisymmetricAero.plain_drag(2.5, 1.3)
     assert pd.weight_names() == ("C_T[const]",)
     for v in (AXIAL, GLIDE):
-        F, M = pd.wrench(v, np.zeros(3), RHO, 0.0, 0.0)
+        F, M = j_wrench(pd, v, np.zeros(3), RHO, 0.0, 0.0)
         q = 0.5 * RHO * v @ v
         np.testing.assert_allclose(F, [-q * 2.5 * 1.3, 0, 0], rtol=1e-14)
         np.testing.assert_allclose(M, 0.0, atol=1e-12)
@@ -358,13 +369,13 @@ def test_mirror_symmetry_about_glide_plane(seed_aero, seed_aero_smooth, beta):
     # Reflection z -> -z: polar vectors (v, F) flip z; axial vectors (omega, M) flip x, y.
     model = seed_aero if beta == "seed" else seed_aero_smooth
     d, dd = 0.3, 0.15
-    F, M = model.wrench(GLIDE, OMEGA, RHO, d, dd)
-    Fm, Mm = model.wrench(mirror(GLIDE), mirror_axial(OMEGA), RHO, d, -dd)
+    F, M = j_wrench(model, GLIDE, OMEGA, RHO, d, dd)
+    Fm, Mm = j_wrench(model, mirror(GLIDE), mirror_axial(OMEGA), RHO, d, -dd)
     np.testing.assert_allclose(Fm, mirror(np.asarray(F)), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(Mm, mirror_axial(np.asarray(M)), rtol=1e-12, atol=1e-12)
     # In-plane flow with deltaDelta = 0 gives no out-of-plane force or in-plane moment.
-    F0, M0 = model.wrench(
-        np.array([9.0, 4.0, 0.0]), np.array([0.0, 0.0, 0.2]), RHO, d, 0.0
+    F0, M0 = j_wrench(
+        model, np.array([9.0, 4.0, 0.0]), np.array([0.0, 0.0, 0.2]), RHO, d, 0.0
     )
     assert abs(float(F0[2])) < 1e-12 and np.all(np.abs(np.asarray(M0[:2])) < 1e-12)
 

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from kitejax._atmosphere import (
     EARTH_RADIUS,
@@ -21,6 +22,21 @@ from kitejax._wind import (
     PowerLawWind,
     TabulatedWind,
 )
+
+
+def _compiled_method(method):
+    # One compile per model type: the height is passed as an array (filter_jit would
+    # treat a Python float as static and recompile for every value).
+    f = eqx.filter_jit(lambda model, x: getattr(model, method)(x))
+    return lambda model, x: f(model, jnp.asarray(x, dtype=float))
+
+
+j_vel = _compiled_method("velocity")
+j_grad = _compiled_method("gradient")
+j_density = _compiled_method("density")
+j_pressure = _compiled_method("pressure")
+j_temperature = _compiled_method("temperature")
+j_altitude = _compiled_method("altitude")
 
 
 def geometric(H):
@@ -56,52 +72,60 @@ ISA_TABLE_GEOMETRIC = [
 def test_isa_table_values_geopotential(H, T, p, rho):
     atm = ISA()
     z = geometric(H)
-    np.testing.assert_allclose(atm.temperature(z), T, rtol=1e-6)
-    np.testing.assert_allclose(atm.pressure(z), p, rtol=2e-5)
-    np.testing.assert_allclose(atm.density(z), rho, rtol=5e-5)
+    np.testing.assert_allclose(j_temperature(atm, z), T, rtol=1e-6)
+    np.testing.assert_allclose(j_pressure(atm, z), p, rtol=2e-5)
+    np.testing.assert_allclose(j_density(atm, z), rho, rtol=5e-5)
     # Barometric inverse.
-    np.testing.assert_allclose(atm.altitude(atm.pressure(z)), z, atol=1e-6)
+    np.testing.assert_allclose(j_altitude(atm, j_pressure(atm, z)), z, atol=1e-6)
 
 
 @pytest.mark.parametrize("z, rho", ISA_TABLE_GEOMETRIC)
 def test_isa_table_values_geometric(z, rho):
-    np.testing.assert_allclose(ISA().density(z), rho, rtol=1e-4)
+    np.testing.assert_allclose(j_density(ISA(), z), rho, rtol=1e-4)
 
 
 def test_isa_ground_offset_and_continuity():
     atm = ISA(h_ground_msl=1000.0)
     ref = ISA()
     for h in [0.0, 250.0, 3000.0]:
-        np.testing.assert_allclose(atm.density(h), ref.density(h + 1000.0), rtol=1e-14)
-        np.testing.assert_allclose(atm.altitude(atm.pressure(h)), h, atol=1e-7)
+        np.testing.assert_allclose(
+            j_density(atm, h), j_density(ref, h + 1000.0), rtol=1e-14
+        )
+        np.testing.assert_allclose(j_altitude(atm, j_pressure(atm, h)), h, atol=1e-7)
     # Continuity of p, T, rho at the tropopause.
     zt = geometric(11000.0)
-    for f in (ref.pressure, ref.temperature, ref.density):
-        np.testing.assert_allclose(f(zt - 1e-6), f(zt + 1e-6), rtol=1e-9)
+    for f in (j_pressure, j_temperature, j_density):
+        np.testing.assert_allclose(f(ref, zt - 1e-6), f(ref, zt + 1e-6), rtol=1e-9)
 
 
 def test_isa_hydrostatic_balance():
     # dp/dh = -rho g(h), g = g0 (r0 / (r0 + h))^2 (geometric height, inverse-square).
     atm = ISA()
+    dp = eqx.filter_jit(lambda a, h: jax.grad(a.pressure)(h))
     for h in [100.0, 4000.0, 12000.0, 18000.0]:
-        dpdh = jax.grad(atm.pressure)(h)
         g = 9.80665 * (EARTH_RADIUS / (EARTH_RADIUS + h)) ** 2
-        np.testing.assert_allclose(dpdh, -atm.density(h) * g, rtol=1e-10)
+        np.testing.assert_allclose(
+            dp(atm, jnp.asarray(h)), -j_density(atm, h) * g, rtol=1e-10
+        )
 
 
 def test_isa_parameter_gradients_vs_finite_differences():
     h = 2500.0
     atm = ISA()
-    steps = {"T0": 1e-3, "p0": 1.0, "lapse": 1e-7, "h_ground_msl": 1e-2}
-    for name, step in steps.items():
+    names = ("h_ground_msl", "T0", "p0", "lapse")
+    steps = np.array([1e-2, 1e-3, 1.0, 1e-7])
 
-        def rho_of(v, name=name):
-            return eqx.tree_at(lambda a: getattr(a, name), atm, v).density(h)
+    def rho_of(x):
+        return ISA(*x).density(h)
 
-        v0 = getattr(atm, name)
-        np.testing.assert_allclose(
-            jax.grad(rho_of)(v0), fd(rho_of, v0, step), rtol=1e-6, atol=1e-12
-        )
+    x0 = np.array([float(getattr(atm, n)) for n in names])
+    g = np.asarray(jax.jit(jax.grad(rho_of))(x0))
+    jrho = jax.jit(rho_of)
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = steps[i]
+        num = (float(jrho(x0 + e)) - float(jrho(x0 - e))) / (2 * steps[i])
+        np.testing.assert_allclose(g[i], num, rtol=1e-6, atol=1e-12)
     # Gradient of the barometric inverse in p.
     atm = ISA()
     p = 70000.0
@@ -168,53 +192,58 @@ def test_direction_convention():
     np.testing.assert_allclose(NoWind().gradient(3.0), np.zeros(3))
 
 
+j_power_speed_grad = jax.jit(
+    jax.grad(lambda p, h: PowerLawWind(p, 10.0, 0.2, 180.0).velocity(h)[0])
+)
+j_log_param_grad = jax.jit(
+    jax.grad(lambda p, h: LogWind(p[0], p[1], p[2], p[3]).velocity(h)[1])
+)
+
+
 def test_power_law_closed_form():
     w = PowerLawWind(8.0, h_ref=10.0, exponent=0.2, direction_deg=180.0)
     for h in [1.0, 10.0, 57.0, 400.0]:
         s = 8.0 * (h / 10.0) ** 0.2
-        np.testing.assert_allclose(w.velocity(h), [s, 0, 0], atol=1e-12)
+        np.testing.assert_allclose(j_vel(w, h), [s, 0, 0], atol=1e-12)
         np.testing.assert_allclose(
-            w.gradient(h), [0.2 * s / h, 0, 0], rtol=1e-12, atol=1e-15
+            j_grad(w, h), [0.2 * s / h, 0, 0], rtol=1e-12, atol=1e-15
         )
     for h in [0.0, -5.0]:
-        assert np.all(np.asarray(w.velocity(h)) == 0.0)
-        assert np.all(np.isfinite(np.asarray(w.gradient(h))))
-        g = jax.grad(lambda p, h=h: PowerLawWind(p, 10.0, 0.2, 180.0).velocity(h)[0])(8.0)
-        assert np.isfinite(g)
+        assert np.all(np.asarray(j_vel(w, h)) == 0.0)
+        assert np.all(np.isfinite(np.asarray(j_grad(w, h))))
+        assert np.isfinite(j_power_speed_grad(8.0, h))
 
 
 def test_log_law_closed_form_and_safe_below_z0():
     w = LogWind(6.0, h_ref=10.0, z0=0.05, direction_deg=90.0)
     for h in [0.5, 10.0, 120.0]:
         s = 6.0 * np.log(h / 0.05) / np.log(10.0 / 0.05)
-        np.testing.assert_allclose(w.velocity(h), [0, -s, 0], atol=1e-12)
+        np.testing.assert_allclose(j_vel(w, h), [0, -s, 0], atol=1e-12)
         np.testing.assert_allclose(
-            w.gradient(h),
+            j_grad(w, h),
             [0, -6.0 / (h * np.log(10.0 / 0.05)), 0],
             rtol=1e-12,
             atol=1e-15,
         )
     for h in [0.05, 0.01, 0.0, -1.0]:
-        assert np.all(np.asarray(w.velocity(h)) == 0.0)
-        assert np.all(np.isfinite(np.asarray(w.gradient(h))))
-
-        def e(p, h=h):
-            return LogWind(p[0], p[1], p[2], p[3]).velocity(h)[1]
-
-        assert np.all(np.isfinite(jax.grad(e)(jnp.array([6.0, 10.0, 0.05, 90.0]))))
+        assert np.all(np.asarray(j_vel(w, h)) == 0.0)
+        assert np.all(np.isfinite(np.asarray(j_grad(w, h))))
+        assert np.all(
+            np.isfinite(j_log_param_grad(jnp.array([6.0, 10.0, 0.05, 90.0]), h))
+        )
 
 
 def test_tabulated_interpolation_and_hold():
     w = TabulatedWind([0.0, 100.0, 300.0], [2.0, 6.0, 10.0], [270.0, 270.0, 180.0])
-    np.testing.assert_allclose(w.velocity(50.0), [0, 4.0, 0], atol=1e-12)
+    np.testing.assert_allclose(j_vel(w, 50.0), [0, 4.0, 0], atol=1e-12)
     # Components, not angles, are interpolated: halfway between (0, 6) and (10, 0).
-    np.testing.assert_allclose(w.velocity(200.0), [5.0, 3.0, 0], atol=1e-12)
-    np.testing.assert_allclose(w.velocity(-10.0), [0, 2.0, 0], atol=1e-12)
-    np.testing.assert_allclose(w.velocity(1e4), [10.0, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(w.gradient(150.0), [10.0 / 200, -6.0 / 200, 0], rtol=1e-12)
-    np.testing.assert_allclose(w.gradient(500.0), [0, 0, 0], atol=1e-15)
+    np.testing.assert_allclose(j_vel(w, 200.0), [5.0, 3.0, 0], atol=1e-12)
+    np.testing.assert_allclose(j_vel(w, -10.0), [0, 2.0, 0], atol=1e-12)
+    np.testing.assert_allclose(j_vel(w, 1e4), [10.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(j_grad(w, 150.0), [10.0 / 200, -6.0 / 200, 0], rtol=1e-12)
+    np.testing.assert_allclose(j_grad(w, 500.0), [0, 0, 0], atol=1e-15)
     single = TabulatedWind([50.0], [3.0], 0.0)
-    np.testing.assert_allclose(single.velocity(7.0), [-3.0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(j_vel(single, 7.0), [-3.0, 0, 0], atol=1e-12)
 
 
 WIND_CASES = {
@@ -227,44 +256,57 @@ WIND_CASES = {
 }
 
 
+_COMPILED = {}
+
+
+def compiled_wind(name):
+    """Per wind case, jitted functions of (flat parameter vector, h), compiled once:
+    velocity, its Jacobians in the parameters (forward, reverse) and its gradient in h."""
+    if name not in _COMPILED:
+        wind = WIND_CASES[name]
+        params, static = eqx.partition(wind, eqx.is_inexact_array)
+        flat, unravel = ravel_pytree(params)
+
+        def vel(x, h):
+            return eqx.combine(unravel(x), static).velocity(h)
+
+        def grad_h(x, h):
+            return eqx.combine(unravel(x), static).gradient(h)
+
+        _COMPILED[name] = (
+            np.asarray(flat),
+            jax.jit(vel),
+            jax.jit(jax.jacfwd(vel)),
+            jax.jit(jax.jacrev(vel)),
+            jax.jit(grad_h),
+        )
+    return _COMPILED[name]
+
+
 @pytest.mark.parametrize("name", list(WIND_CASES))
 def test_wind_parameter_gradients_vs_finite_differences(name):
-    wind = WIND_CASES[name]
-    refs = wind.parameter_refs(lambda s: s)
-    assert all(n.startswith("wind.") for n in refs)
-    h = 137.0
-    leaves = {}
-    for n, r in refs.items():
-        leaves.setdefault(id(r.where(wind)), (r, []))[1].append((n, r.index))
-
-    def vel(values, where):
-        return eqx.tree_at(where, wind, values).velocity(h)
-
-    for r, _names in leaves.values():
-        x0 = jnp.asarray(r.where(wind))
-        J = jax.jacfwd(vel)(x0, r.where)
-        Jr = jax.jacrev(vel)(x0, r.where)
-        e = jnp.ones_like(x0) if x0.ndim == 0 else None
-        if x0.ndim == 0:
-            step = 1e-6 * max(1.0, abs(float(x0)))
-            num = fd(lambda v, r=r: vel(v, r.where), x0, step)
-            np.testing.assert_allclose(J, num, rtol=1e-6, atol=1e-9)
-            np.testing.assert_allclose(Jr, num, rtol=1e-6, atol=1e-9)
-        else:
-            for i in range(x0.shape[0]):
-                e = jnp.zeros_like(x0).at[i].set(1e-6 * max(1.0, abs(float(x0[i]))))
-                num = (vel(x0 + e, r.where) - vel(x0 - e, r.where)) / (2 * e[i])
-                np.testing.assert_allclose(J[:, i], num, rtol=1e-6, atol=1e-9)
-                np.testing.assert_allclose(Jr[:, i], num, rtol=1e-6, atol=1e-9)
+    x0, vel, jfwd, jrev, _ = compiled_wind(name)
+    refs = WIND_CASES[name].parameter_refs(lambda s: s)
+    assert refs and all(n.startswith("wind.") for n in refs)
+    for h in (0.3, 137.0):
+        num = np.zeros((3, x0.size))
+        for i in range(x0.size):
+            e = np.zeros_like(x0)
+            e[i] = 1e-6 * max(1.0, abs(x0[i]))
+            num[:, i] = (np.asarray(vel(x0 + e, h)) - np.asarray(vel(x0 - e, h))) / (
+                2 * e[i]
+            )
+        np.testing.assert_allclose(jfwd(x0, h), num, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(jrev(x0, h), num, rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", list(WIND_CASES))
-@pytest.mark.parametrize("h", [0.3, 37.0, 250.0])
-def test_wind_height_gradient_vs_finite_differences(name, h):
-    wind = WIND_CASES[name]
-    num = fd(wind.velocity, h, 1e-5)
-    np.testing.assert_allclose(wind.gradient(h), num, rtol=1e-6, atol=1e-8)
-    assert float(wind.velocity(h)[2]) == 0.0
+def test_wind_height_gradient_vs_finite_differences(name):
+    x0, vel, _, _, grad_h = compiled_wind(name)
+    for h in (0.3, 37.0, 250.0):
+        num = (np.asarray(vel(x0, h + 1e-5)) - np.asarray(vel(x0, h - 1e-5))) / 2e-5
+        np.testing.assert_allclose(grad_h(x0, h), num, rtol=1e-6, atol=1e-8)
+        assert float(vel(x0, h)[2]) == 0.0
 
 
 def test_tabulated_refs_names():

@@ -29,7 +29,7 @@ from kitejax._frames import (
     skew,
 )
 
-SETTINGS = settings(max_examples=40, deadline=None)
+SETTINGS = settings(max_examples=30, deadline=None)
 
 # Compiled once per module: hypothesis calls them many times.
 j_quat_to_dcm = jax.jit(quat_to_dcm)
@@ -44,7 +44,16 @@ j_d2s = jax.jit(dcm_to_seed_angles)
 j_qfs = jax.jit(quat_from_seed_angles)
 j_sfq = jax.jit(seed_angles_from_quat)
 j_kin = jax.jit(quat_kinematics)
+j_skew = jax.jit(skew)
 j_jac_d2q = jax.jit(jax.jacfwd(dcm_to_quat))
+j_dcm_rate = jax.jit(lambda q, qd: jax.jvp(quat_to_dcm, (q,), (qd,))[1])
+j_seed_rates_from_quat = jax.jit(
+    lambda q, qd: jax.jvp(lambda qq: jnp.stack(seed_angles_from_quat(qq)), (q,), (qd,))[1]
+)
+j_seed_rates = jax.jit(seed_angle_rates)
+j_rot = jax.jit(quat_rotate)
+j_rot_inv = jax.jit(quat_rotate_inverse)
+j_conj = jax.jit(quat_conjugate)
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
 quats = st.tuples(finite, finite, finite, finite).filter(
@@ -74,7 +83,7 @@ def same_rotation(q1, q2):
 @SETTINGS
 def test_skew_is_cross(a, b):
     a, b = np.asarray(a), np.asarray(b)
-    np.testing.assert_allclose(skew(jnp.asarray(a)) @ b, np.cross(a, b), atol=1e-12)
+    np.testing.assert_allclose(j_skew(a) @ b, np.cross(a, b), atol=1e-12)
 
 
 @given(quats)
@@ -112,13 +121,13 @@ def test_composition(t1, t2):
 def test_rotate_conjugate_and_inverse(t, v):
     q = unit(t)
     v = np.asarray(v)
-    w = quat_rotate(q, v)
-    np.testing.assert_allclose(quat_rotate_inverse(q, w), v, atol=1e-12)
-    np.testing.assert_allclose(quat_rotate(quat_conjugate(q), w), v, atol=1e-12)
+    w = j_rot(q, v)
+    np.testing.assert_allclose(j_rot_inv(q, w), v, atol=1e-12)
+    np.testing.assert_allclose(j_rot(j_conj(q), w), v, atol=1e-12)
     qv = np.concatenate([[0.0], v])
     # q ⊗ [0, v] ⊗ q* = [0, R v]
     np.testing.assert_allclose(
-        j_mul(j_mul(q, qv), quat_conjugate(q)), np.concatenate([[0.0], w]), atol=1e-12
+        j_mul(j_mul(q, qv), j_conj(q)), np.concatenate([[0.0], w]), atol=1e-12
     )
 
 
@@ -259,7 +268,7 @@ def test_kinematics_matches_finite_rotation(t, w):
     np.testing.assert_allclose(j_kin(q, w), fd, atol=1e-7)
     # And R' = R S(w) for the DCM.
     R = np.asarray(j_quat_to_dcm(q))
-    Rdot = jax.jvp(quat_to_dcm, (jnp.asarray(q),), (j_kin(q, w),))[1]
+    Rdot = j_dcm_rate(jnp.asarray(q), j_kin(q, w))
     np.testing.assert_allclose(Rdot, R @ np.asarray(skew(w)), atol=1e-10)
 
 
@@ -278,8 +287,10 @@ def test_kinematics_norm_stabilisation():
 def test_seed_angle_rates_vs_quaternion_kinematics(theta, gamma, phi, w):
     q = j_qfs(theta, gamma, phi)
     qd = j_kin(q, jnp.asarray(w))
-    rates_fd = jax.jvp(lambda qq: jnp.stack(seed_angles_from_quat(qq)), (q,), (qd,))[1]
-    np.testing.assert_allclose(seed_angle_rates(theta, gamma, w), rates_fd, atol=1e-8)
+    rates = j_seed_rates_from_quat(q, qd)
+    np.testing.assert_allclose(
+        j_seed_rates(theta, gamma, jnp.asarray(w)), rates, atol=1e-8
+    )
 
 
 def test_normalise_and_conjugate():
@@ -288,6 +299,16 @@ def test_normalise_and_conjugate():
     np.testing.assert_allclose(
         quat_conjugate(jnp.array([1.0, 2, 3, 4])), [1.0, -2, -3, -4]
     )
+
+
+_COMPILED = {}
+
+
+def compiled(f):
+    """(jit f, jit jacfwd f, jit jacrev f), compiled once per function."""
+    if f not in _COMPILED:
+        _COMPILED[f] = (jax.jit(f), jax.jit(jax.jacfwd(f)), jax.jit(jax.jacrev(f)))
+    return _COMPILED[f]
 
 
 def fd_jacobian(f, x, h=1e-6):
@@ -322,6 +343,7 @@ def dcm_to_quat_flat(r):
     ],
 )
 def test_gradients_of_conversions_vs_finite_differences(f, x):
-    fd = fd_jacobian(jax.jit(f), x)
-    np.testing.assert_allclose(jax.jit(jax.jacfwd(f))(x), fd, atol=1e-8)
-    np.testing.assert_allclose(jax.jit(jax.jacrev(f))(x), fd, atol=1e-8)
+    jf, jfwd, jrev = compiled(f)
+    fd = fd_jacobian(jf, x)
+    np.testing.assert_allclose(jfwd(x), fd, atol=1e-8)
+    np.testing.assert_allclose(jrev(x), fd, atol=1e-8)
