@@ -203,6 +203,11 @@ def simulate(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
         ax[1].set_ylabel("angle (deg)")
         ax[1].legend()
         ax[1].grid(True, alpha=0.3)
+        if system.is_dimensional:
+            top = ax[0].secondary_xaxis(
+                "top", functions=(lambda x: x * ts_unit, lambda x: x / ts_unit)
+            )
+            top.set_xlabel("t (s)")
         fig.suptitle(f"planar parachute-load system: {os.path.basename(doc.path)}")
         fig.tight_layout()
         atomic_savefig(fig, png_path, dpi=120)
