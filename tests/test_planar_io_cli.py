@@ -168,3 +168,18 @@ def test_cli_simulate_writes_csv_and_png(tmp_path, capsys):
     assert main(["simulate", str(src), "--out", str(out_dir), "--no-plot"]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
     assert src.read_text().startswith("[system]")
+
+
+def test_cli_unstable_system_and_trim_json(tmp_path, capsys):
+    # A statically unstable canopy (dC_N/dalpha > 0): b < 0 and c < 0.
+    src = tmp_path / "unstable.toml"
+    src.write_text(GOOD.replace("dCN_dalpha = -0.676", "dCN_dalpha = 0.2"))
+    assert main(["stability", str(src), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["routh_stable"] is False
+    assert max(re for re, _ in out["roots"]) > 0
+    assert main(["stability", str(src)]) == 0
+    assert "UNSTABLE" in capsys.readouterr().out
+    assert main(["trim", str(src), "--json"]) == 0
+    trim = json.loads(capsys.readouterr().out)
+    assert trim["state"] == [1.0, -0.0, 0.0, 0.0] and trim["residual"] == 0.0
