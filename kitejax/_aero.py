@@ -35,8 +35,9 @@ equation-error linear least-squares solution): each coefficient is
 nonzero exponents in the order `a`, `b`, `d`, `dd`: `a1d2` is `alpha delta^2`, `b2` is
 `beta^2`, `a1dd1` is `alpha deltaDelta`, `const` is the constant term. A weight is named
 after its coefficient: `C_x[a1d2]`, `m_z[const]`; the axisymmetric model's weights are
-`C_T[const]`, `C_T[a2]`, `C_N[a1]`, `C_m[a1]`, ... Named parameters add the prefix
-`"aero."` by default (`"aero.C_x[a1d2]"`, `"aero.S"`, `"aero.L"`, `"aero.r_D[0]"`).
+`C_T[const]`, `C_T[a2]`, `C_N[a1]`, `C_m[a1]`, ... The named parameters of a model
+are its weight names plus `S`, `L`, `r_D[0]`, `r_D[1]`, `r_D[2]`, with an optional prefix
+that a system with several canopies composes (`"brake.C_T[const]"`).
 """
 
 import abc
@@ -399,14 +400,15 @@ class AbstractCanopyAero(eqx.Module):
 
     @abc.abstractmethod
     def parameter_refs(
-        self, get: Callable[[Any], "AbstractCanopyAero"], prefix: str = "aero."
+        self, get: Callable[[Any], "AbstractCanopyAero"], prefix: str = ""
     ) -> dict[str, ParamRef]:
         """Named scalar parameters (weights, `S`, `L`, `r_D[k]`), each name prefixed.
 
         **Arguments:**
 
         - `get`: function `system -> this aero model`.
-        - `prefix`: prepended to every name (default `"aero."`).
+        - `prefix`: prepended to every name (default none; a system with several
+          canopies composes e.g. `"brake."`).
         """
 
     def wrench(
@@ -615,7 +617,7 @@ class PolynomialAero(AbstractLinearCanopyAero):
     def weight_names(self) -> tuple[str, ...]:
         return tuple(n for c in self._coeffs() for n in c.weight_names())
 
-    def parameter_refs(self, get, prefix: str = "aero.") -> dict[str, ParamRef]:
+    def parameter_refs(self, get, prefix: str = "") -> dict[str, ParamRef]:
         refs = {}
         for cname in COEFFICIENT_NAMES:
             coeff = getattr(self, cname)
@@ -853,7 +855,7 @@ class AxisymmetricAero(AbstractLinearCanopyAero):
             + tuple(f"C_m[{mono(k)}]" for k in range(1, self.C_m.shape[0] + 1))
         )
 
-    def parameter_refs(self, get, prefix: str = "aero.") -> dict[str, ParamRef]:
+    def parameter_refs(self, get, prefix: str = "") -> dict[str, ParamRef]:
         refs = {}
         names = self.weight_names()
         i = 0

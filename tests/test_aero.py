@@ -238,7 +238,7 @@ def test_features_at_weights_equal_coefficients(seed_aero, seed_aero_smooth):
 
 
 def test_parameter_refs_cover_all_weights(seed_aero):
-    refs = seed_aero.parameter_refs(lambda s: s["aero"])
+    refs = seed_aero.parameter_refs(lambda s: s["aero"], prefix="aero.")
     holder = {"aero": seed_aero}
     w = np.asarray(seed_aero.weight_vector())
     for i, n in enumerate(seed_aero.weight_names()):
@@ -248,7 +248,7 @@ def test_parameter_refs_cover_all_weights(seed_aero):
     np.testing.assert_allclose(np.asarray(refs["aero.r_D[0]"].where(holder))[0], -3.1)
     assert len(refs) == len(w) + 5
     ax = AxisymmetricAero(2.0, [0.8, 0.1], [0.5], [])
-    assert list(ax.parameter_refs(lambda s: s, prefix="")) == [
+    assert list(ax.parameter_refs(lambda s: s)) == [
         "C_T[const]",
         "C_T[a1]",
         "C_N[a1]",
