@@ -384,7 +384,8 @@ def test_mirror_symmetry_about_glide_plane(seed_aero, seed_aero_smooth, beta):
 
 
 def make_flat_wrench(model):
-    """(v_rel, omega, weights) -> [F, M] as one differentiable function of one vector."""
+    """x = [v_rel (3), omega (3), rho, delta, delta_delta, S, L, r_D (3), weights] ->
+    [F, M]: the wrench as one differentiable function of one vector."""
     nw = len(model.weight_names())
 
     if isinstance(model, PolynomialAero):
@@ -409,12 +410,16 @@ def make_flat_wrench(model):
             )
 
     def f(x):
-        m = set_weights(model, x[6:])
-        F, M = m.wrench(x[:3], x[3:6], RHO, 0.35, -0.12)
+        m = set_weights(model, x[14:])
+        m = eqx.tree_at(lambda mm: (mm.S, mm.L, mm.r_D), m, (x[9], x[10], x[11:14]))
+        F, M = m.wrench(x[:3], x[3:6], x[6], x[7], x[8])
         return jnp.concatenate([F, M])
 
-    x0 = np.concatenate([np.zeros(6), np.asarray(model.weight_vector())])
-    assert x0.size == 6 + nw
+    geometry = [float(model.S), float(model.L), *np.asarray(model.r_D)]
+    x0 = np.concatenate(
+        [np.zeros(6), [RHO, 0.35, -0.12], geometry, model.weight_vector()]
+    )
+    assert x0.size == 14 + nw
     return f, x0
 
 
