@@ -289,7 +289,13 @@ def main(argv=None):
     grp = "eq 63a: eq 63 divided by a; Routh (eq 53)"
     monic = coeffs / coeffs[0]
     t.add(grp, "b / a", "0.4525", monic[1], "a is 608.79, not 610 (see eq 63)")
-    t.add(grp, "c / a", "0.1533", monic[2])
+    t.add(
+        grp,
+        "c / a",
+        "0.1533",
+        monic[2],
+        "a and c as in eq 63 (93.5 / 610 = 0.15328; 93.216 / 608.79 = 0.15312)",
+    )
     t.add(
         grp,
         "d / a",

@@ -253,3 +253,20 @@ def test_vmap_over_parameter_sets_equals_loop(seed):
         np.testing.assert_allclose(jac_b[i], jac, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(coeffs_b[i], coeffs, rtol=1e-13)
         np.testing.assert_allclose(margin_b[i], margin, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_experiment_reproduces_report_table(repo_root, tmp_path):
+    """The seed-001 experiment runs end to end; every printed number that differs
+    beyond the report's rounding has a stated cause."""
+    import csv
+    import runpy
+
+    mod = runpy.run_path(str(repo_root / "experiments" / "seed001_stability.py"))
+    assert mod["main"](["--out", str(tmp_path)]) == 0
+    with open(tmp_path / "table.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) >= 90
+    for row in rows:
+        assert row["within_rounding"] == "true" or row["cause"], row
+    assert (tmp_path / "alpha_beta.png").stat().st_size > 20_000
