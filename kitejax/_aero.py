@@ -357,12 +357,17 @@ class PolynomialCoefficient(eqx.Module):
         if not self.exponents:
             return jnp.zeros((0,), dtype=dtype)
         e = np.asarray(self.exponents)
-        # Static gathers from the power tables: a small graph (fast to compile and to
-        # run) whatever the number of terms.
-        out = tables[0][e[:, 0]]
-        for v in range(1, 4):
-            if np.any(e[:, v]):
-                out = out * tables[v][e[:, v]]
+        # Selection by constant one-hot matrices (dense products, not gathers): a graph
+        # whose size does not grow with the number of terms, and whose derivatives
+        # (batched under jacfwd/jacrev) compile fast on XLA:CPU.
+        out = None
+        for v in range(4):
+            if v > 0 and not np.any(e[:, v]):
+                continue
+            onehot = np.zeros((tables[v].shape[0], e.shape[0]))
+            onehot[e[:, v], np.arange(e.shape[0])] = 1.0
+            sel = tables[v] @ jnp.asarray(onehot, dtype=tables[v].dtype)
+            out = sel if out is None else out * sel
         return out.astype(dtype)
 
     def __call__(
@@ -584,32 +589,32 @@ class PolynomialAero(AbstractLinearCanopyAero):
         tables = _power_tables((alpha, beta, delta, delta_delta), max_exps)
         return tuple(c.features_from_tables(tables) for c in coeffs)
 
-    def _rows(self) -> np.ndarray:
-        # Static: which coefficient (row 0..5) each weight belongs to.
-        return np.concatenate(
+    def _row_selector(self) -> np.ndarray:
+        # Static (6, weights) 0/1 matrix: which coefficient each weight belongs to.
+        rows = np.concatenate(
             [
                 np.full(len(c.exponents), i, dtype=int)
                 for i, c in enumerate(self._coeffs())
             ]
         )
+        sel = np.zeros((6, rows.size))
+        sel[rows, np.arange(rows.size)] = 1.0
+        return sel
 
     def feature_matrix(
         self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
     ) -> Float[Array, "6 weights"]:
         alpha, beta = self.angles(v_D)
         feats = jnp.concatenate(self.features(alpha, beta, delta, delta_delta))
-        rows = self._rows()
-        Phi = jnp.zeros((6, rows.size), dtype=feats.dtype)
-        return Phi.at[rows, np.arange(rows.size)].set(feats)
+        return jnp.asarray(self._row_selector(), dtype=feats.dtype) * feats[None, :]
 
     def coefficients(
         self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
     ) -> Vec6:
         alpha, beta = self.angles(v_D)
         feats = jnp.concatenate(self.features(alpha, beta, delta, delta_delta))
-        rows = self._rows()
         terms = feats * self.weight_vector()
-        return jnp.zeros((6,), dtype=terms.dtype).at[rows].add(terms)
+        return jnp.asarray(self._row_selector(), dtype=terms.dtype) @ terms
 
     def weight_vector(self) -> Float[Array, " weights"]:
         return jnp.concatenate([c.weights for c in self._coeffs()])

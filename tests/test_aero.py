@@ -211,15 +211,32 @@ def test_seed_preset_structure_and_values(seed_aero):
 
 
 def test_features_at_weights_equal_coefficients(seed_aero, seed_aero_smooth):
-    ax = AxisymmetricAero(3.0, [0.9, 0.1, -0.3], [0.6, -0.2, 0.05], [0.2, 0.1])
-    for model in (seed_aero, seed_aero_smooth, ax):
+    # Phi @ weights against the independent formulas (not against coefficients(),
+    # which shares code with feature_matrix()).
+    v2 = np.array([6.0, 2.0, 1.5])
+    for model, v in ((seed_aero, GLIDE), (seed_aero, v2)):
         assert isinstance(model, AbstractLinearCanopyAero)
-        for v in (GLIDE, AXIAL, np.array([3.0, -2.0, 4.0])):
-            Phi = model.feature_matrix(v, 0.4, -0.2)
-            assert Phi.shape == (6, len(model.weight_names()))
-            np.testing.assert_allclose(
-                Phi @ model.weight_vector(), model.coefficients(v, 0.4, -0.2), atol=1e-14
-            )
+        Phi = model.feature_matrix(v, 0.4, -0.2)
+        assert Phi.shape == (6, len(model.weight_names()))
+        np.testing.assert_allclose(
+            Phi @ model.weight_vector(), seed_reference(v, 0.4, -0.2), atol=1e-13
+        )
+    ax = AxisymmetricAero(3.0, AX_T, AX_N, AX_M)
+    a, phi = 0.6, -0.8
+    v = 7.0 * np.array([np.cos(a), np.sin(a) * np.cos(phi), np.sin(a) * np.sin(phi)])
+    Phi = ax.feature_matrix(v, 0.0, 0.0)
+    assert Phi.shape == (6, 8)
+    np.testing.assert_allclose(
+        Phi @ ax.weight_vector(), axisym_reference(a, phi, AX_T, AX_N, AX_M), atol=1e-13
+    )
+    # Smooth beta at axial flow: every alpha/beta/deltaDelta monomial vanishes.
+    Phi = np.asarray(seed_aero_smooth.feature_matrix(AXIAL, 0.4, 0.0))
+    names = seed_aero_smooth.weight_names()
+    for j, n in enumerate(names):
+        mono = n[n.index("[") + 1 : -1]
+        i, jb, k, l = parse_monomial(mono)
+        expected = 0.4**k if (i == 0 and jb == 0 and l == 0) else 0.0
+        assert Phi[:, j].sum() == pytest.approx(expected, abs=1e-15)
     # The per-coefficient features of the polynomial model.
     alpha, beta = seed_aero.angles(GLIDE)
     feats = seed_aero.features(alpha, beta, 0.4, -0.2)
