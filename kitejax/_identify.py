@@ -924,6 +924,11 @@ def fit(
         y0s=tuple(y0s),
         seg_states=tuple(seg_states),
     )
+    # Canonical leaves (no weak types, numpy-backed values): two fits of the same
+    # structure then trace identically and share every compiled function.
+    root = jax.tree_util.tree_map(
+        lambda x: jnp.asarray(np.asarray(x)) if eqx.is_array(x) else x, root
+    )
 
     # Unknowns with transforms.
     unknowns: list[_Unknown] = []
