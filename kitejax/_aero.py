@@ -357,17 +357,12 @@ class PolynomialCoefficient(eqx.Module):
         if not self.exponents:
             return jnp.zeros((0,), dtype=dtype)
         e = np.asarray(self.exponents)
-        # Selection by constant one-hot matrices (dense products, not gathers): a graph
-        # whose size does not grow with the number of terms, and whose derivatives
-        # (batched under jacfwd/jacrev) compile fast on XLA:CPU.
-        out = None
-        for v in range(4):
-            if v > 0 and not np.any(e[:, v]):
-                continue
-            onehot = np.zeros((tables[v].shape[0], e.shape[0]))
-            onehot[e[:, v], np.arange(e.shape[0])] = 1.0
-            sel = tables[v] @ jnp.asarray(onehot, dtype=tables[v].dtype)
-            out = sel if out is None else out * sel
+        # Static gathers from the power tables: a small graph whatever the number of
+        # terms (measured faster at run time on XLA:CPU than one-hot products).
+        out = tables[0][e[:, 0]]
+        for v in range(1, 4):
+            if np.any(e[:, v]):
+                out = out * tables[v][e[:, v]]
         return out.astype(dtype)
 
     def __call__(
@@ -589,32 +584,42 @@ class PolynomialAero(AbstractLinearCanopyAero):
         tables = _power_tables((alpha, beta, delta, delta_delta), max_exps)
         return tuple(c.features_from_tables(tables) for c in coeffs)
 
-    def _row_selector(self) -> np.ndarray:
-        # Static (6, weights) 0/1 matrix: which coefficient each weight belongs to.
-        rows = np.concatenate(
-            [
-                np.full(len(c.exponents), i, dtype=int)
-                for i, c in enumerate(self._coeffs())
-            ]
-        )
-        sel = np.zeros((6, rows.size))
-        sel[rows, np.arange(rows.size)] = 1.0
-        return sel
+    def _blocks(self) -> list[tuple[int, int]]:
+        # Static (offset, size) of each coefficient's weights in weight_vector().
+        out, offset = [], 0
+        for c in self._coeffs():
+            out.append((offset, len(c.exponents)))
+            offset += len(c.exponents)
+        return out
 
     def feature_matrix(
         self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
     ) -> Float[Array, "6 weights"]:
         alpha, beta = self.angles(v_D)
-        feats = jnp.concatenate(self.features(alpha, beta, delta, delta_delta))
-        return jnp.asarray(self._row_selector(), dtype=feats.dtype) * feats[None, :]
+        feats = self.features(alpha, beta, delta, delta_delta)
+        total = sum(f.shape[0] for f in feats)
+        rows = []
+        for f, (offset, n) in zip(feats, self._blocks(), strict=True):
+            rows.append(
+                jnp.concatenate(
+                    [
+                        jnp.zeros((offset,), dtype=f.dtype),
+                        f,
+                        jnp.zeros((total - offset - n,), dtype=f.dtype),
+                    ]
+                )
+            )
+        return jnp.stack(rows)
 
     def coefficients(
         self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
     ) -> Vec6:
         alpha, beta = self.angles(v_D)
-        feats = jnp.concatenate(self.features(alpha, beta, delta, delta_delta))
-        terms = feats * self.weight_vector()
-        return jnp.asarray(self._row_selector(), dtype=terms.dtype) @ terms
+        feats = self.features(alpha, beta, delta, delta_delta)
+        # One short dot product per coefficient (no scatter: faster on XLA:CPU).
+        return jnp.stack(
+            [f @ c.weights for f, c in zip(feats, self._coeffs(), strict=True)]
+        )
 
     def weight_vector(self) -> Float[Array, " weights"]:
         return jnp.concatenate([c.weights for c in self._coeffs()])
