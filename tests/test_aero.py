@@ -456,21 +456,33 @@ def compiled_wrench(key, model):
     return _COMPILED[key]
 
 
-def check_wrench_gradients(key, model, v, omega):
+def check_wrench_gradients(key, model, v, omega, *, reverse=True):
     jf, jfwd, jrev, x0 = compiled_wrench(key, model)
     x0 = x0.copy()
     x0[:3], x0[3:6] = v, omega
     J_fwd = np.asarray(jfwd(x0))
-    J_rev = np.asarray(jrev(x0))
-    assert np.all(np.isfinite(J_fwd)) and np.all(np.isfinite(J_rev))
+    assert np.all(np.isfinite(J_fwd))
     num = fd_jac(jf, x0, 1e-6)
     scale = np.max(np.abs(num))
     np.testing.assert_allclose(J_fwd, num, rtol=1e-6, atol=1e-8 * scale)
-    np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-12, atol=1e-12 * scale)
+    if reverse:
+        J_rev = np.asarray(jrev(x0))
+        np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-12, atol=1e-12 * scale)
 
 
 def test_wrench_gradients_seed_preset_gliding(seed_aero):
+    # Reverse mode of the same code path is checked by the smooth-beta and
+    # axisymmetric cases (at axial flow too) and, for this model, in the slow test.
+    check_wrench_gradients("seed", seed_aero, GLIDE, OMEGA, reverse=False)
+
+
+@pytest.mark.slow
+def test_wrench_reverse_mode_seed_preset(seed_aero):
     check_wrench_gradients("seed", seed_aero, GLIDE, OMEGA)
+    _, _, jrev, x0 = compiled_wrench("seed", seed_aero)
+    x0 = x0.copy()
+    x0[:3] = AXIAL
+    assert np.all(np.isfinite(np.asarray(jrev(x0))))
 
 
 @pytest.mark.parametrize("v, omega", [(AXIAL, np.zeros(3)), (GLIDE, OMEGA)])
@@ -480,11 +492,10 @@ def test_wrench_gradients_polynomial_smooth_beta(seed_aero_smooth, v, omega):
 
 
 def test_seed_beta_gradients_finite_at_axial_flow(seed_aero):
-    _, jfwd, jrev, x0 = compiled_wrench("seed", seed_aero)
+    _, jfwd, _, x0 = compiled_wrench("seed", seed_aero)
     x0 = x0.copy()
     x0[:3] = AXIAL
-    for jac in (jfwd, jrev):
-        assert np.all(np.isfinite(np.asarray(jac(x0))))
+    assert np.all(np.isfinite(np.asarray(jfwd(x0))))
 
 
 @pytest.mark.parametrize(
