@@ -334,3 +334,55 @@ def test_planar_system_outputs_and_errors():
         measurement_for(
             _channel("angular_rate", sensor=SensorPlacement(body="payload")), SYSTEM
         )
+
+
+@pytest.fixture(scope="module")
+def canopy(repo_root_module):
+    from kitejax._system_file import load_system
+
+    path = repo_root_module / "data/systems/canopy_payload.toml"
+    if not path.is_file():
+        pytest.skip("data/systems/canopy_payload.toml not present")
+    return load_system(path)
+
+
+@pytest.fixture(scope="module")
+def repo_root_module():
+    import pathlib
+
+    return pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_canopy_system_provides_every_rigid_sensor(canopy):
+    """The canopy-with-payload system has the outputs every rigid-body kind needs."""
+    for kind in RIGID_KINDS:
+        m = measurement_for(_channel(kind), canopy)
+        assert m is not None
+
+
+@pytest.mark.slow
+def test_canopy_imu_specific_force_vs_second_differences(canopy):
+    """On the real canopy system (apparent masses, aerodynamics): the accelerometer
+    model at a lever arm against the second derivative of the simulated IMU position,
+    which checks the system's `accel_body`/`omega_dot_body` outputs too."""
+    y0 = canopy.initial_state(
+        (0.0, 0.0, -1000.0),
+        seed_angles=np.radians([20.0, 8.0, 0.0]),
+        v_body=(6.0, 1.0, 0.5),
+        omega_body=(0.1, -0.2, 0.3),
+    )
+    h = 1e-3
+    ts = np.sort((np.linspace(0.5, 8.0, 9)[:, None] + h * np.arange(-2, 3)).ravel())
+    traj = simulate(canopy, y0, 0.0, 9.0, ts=jnp.asarray(ts), rtol=1e-12, atol=1e-12)
+    ys = traj.ys.reshape(9, 5, 13)
+    R = jax.vmap(jax.vmap(quat_to_dcm))(ys[..., 3:7])
+    p = np.asarray(ys[..., :3] + R @ R_LEVER)
+    _, d2 = _fd(p, h)
+    Rc = np.asarray(R[:, 2])
+    g = float(canopy.g)
+    f_expected = np.einsum("ji,nkj,nk->ni", C_SENSOR, Rc, d2 - np.array([0.0, 0.0, g]))
+    m = measurement_for(_channel("specific_force"), canopy)
+    f = jax.vmap(lambda t, y: m(canopy, t, y, None))(
+        traj.ts.reshape(9, 5)[:, 2], ys[:, 2]
+    )
+    np.testing.assert_allclose(np.asarray(f), f_expected, atol=1e-4)
