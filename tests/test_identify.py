@@ -123,7 +123,9 @@ def test_jacobian_matches_central_differences(base_fit):
     # parameters; exact forward-mode Jacobian vs central differences of the residual.
     problem = base_fit.extra["problem"]
     w = base_fit.extra["weights"]
-    problem = eqx.tree_at(lambda p: p.root.system.k, problem, jnp.asarray(0.4))
+    problem = eqx.tree_at(
+        lambda p: p.root.system.k, problem, jnp.asarray(np.float64(0.4))
+    )
     lsq = _LSQFn(problem)
     theta = jnp.asarray(base_fit.extra["theta"]) * jnp.array([1.2, 0.7, 1.1, 0.9])
     J = np.asarray(_jacobian_jit(lsq, theta, w))
