@@ -40,6 +40,7 @@ def _compiled_method(method):
 
 j_coeffs = _compiled_method("coefficients")
 j_wrench = _compiled_method("wrench")
+j_features = _compiled_method("feature_matrix")
 
 
 def angles_vec(v):
@@ -216,7 +217,7 @@ def test_features_at_weights_equal_coefficients(seed_aero, seed_aero_smooth):
     v2 = np.array([6.0, 2.0, 1.5])
     for model, v in ((seed_aero, GLIDE), (seed_aero, v2)):
         assert isinstance(model, AbstractLinearCanopyAero)
-        Phi = model.feature_matrix(v, 0.4, -0.2)
+        Phi = j_features(model, v, 0.4, -0.2)
         assert Phi.shape == (6, len(model.weight_names()))
         np.testing.assert_allclose(
             Phi @ model.weight_vector(), seed_reference(v, 0.4, -0.2), atol=1e-13
@@ -224,13 +225,13 @@ def test_features_at_weights_equal_coefficients(seed_aero, seed_aero_smooth):
     ax = AxisymmetricAero(3.0, AX_T, AX_N, AX_M)
     a, phi = 0.6, -0.8
     v = 7.0 * np.array([np.cos(a), np.sin(a) * np.cos(phi), np.sin(a) * np.sin(phi)])
-    Phi = ax.feature_matrix(v, 0.0, 0.0)
+    Phi = j_features(ax, v, 0.0, 0.0)
     assert Phi.shape == (6, 8)
     np.testing.assert_allclose(
         Phi @ ax.weight_vector(), axisym_reference(a, phi, AX_T, AX_N, AX_M), atol=1e-13
     )
     # Smooth beta at axial flow: every alpha/beta/deltaDelta monomial vanishes.
-    Phi = np.asarray(seed_aero_smooth.feature_matrix(AXIAL, 0.4, 0.0))
+    Phi = np.asarray(j_features(seed_aero_smooth, AXIAL, 0.4, 0.0))
     names = seed_aero_smooth.weight_names()
     for j, n in enumerate(names):
         mono = n[n.index("[") + 1 : -1]
