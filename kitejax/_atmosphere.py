@@ -188,6 +188,39 @@ class ISA(AbstractThermodynamicAtmosphere):
                 f"give a non-positive tropopause temperature {T11!r} K"
             )
 
+    @classmethod
+    def from_ground(
+        cls,
+        T_ground: ArrayLike,
+        p_ground: ArrayLike,
+        h_ground_msl: ArrayLike = 0.0,
+        lapse: ArrayLike = 0.0065,
+    ) -> "ISA":
+        """An ISA-shaped atmosphere through the day's ground conditions.
+
+        Sea-level values are extrapolated down the troposphere from a ground station
+        (temperature `T_ground`, station pressure `p_ground` at `h_ground_msl`), so that
+        `temperature(0) == T_ground` and `pressure(0) == p_ground` (the ground must be
+        in the troposphere, below 11 km geopotential).
+
+        **Arguments:**
+
+        - `T_ground`: air temperature at the ground (K), > 0.
+        - `p_ground`: static pressure at the ground (Pa), > 0 (QFE).
+        - `h_ground_msl`: ground altitude above mean sea level (m).
+        - `lapse`: tropospheric lapse rate (K/m), > 0.
+
+        **Returns:** an [`ISA`][] (differentiable in all four arguments).
+        """
+        T_ground = _check_scalar("ISA.from_ground T_ground", T_ground, positive=True)
+        p_ground = _check_scalar("ISA.from_ground p_ground", p_ground, positive=True)
+        lapse = _check_scalar("ISA.lapse", lapse, positive=True)
+        h_ground_msl = _check_scalar("ISA.h_ground_msl", h_ground_msl)
+        Hg = _geopotential(h_ground_msl)
+        T0 = T_ground + lapse * Hg
+        p0 = p_ground * (T0 / T_ground) ** (G0 / (R_AIR * lapse))
+        return cls(h_ground_msl=h_ground_msl, T0=T0, p0=p0, lapse=lapse)
+
     def _exponent(self):
         return G0 / (R_AIR * self.lapse)
 

@@ -98,6 +98,18 @@ def test_isa_ground_offset_and_continuity():
         np.testing.assert_allclose(f(ref, zt - 1e-6), f(ref, zt + 1e-6), rtol=1e-9)
 
 
+def test_isa_from_ground_conditions():
+    atm = ISA.from_ground(T_ground=295.0, p_ground=95000.0, h_ground_msl=450.0)
+    np.testing.assert_allclose(j_temperature(atm, 0.0), 295.0, rtol=1e-14)
+    np.testing.assert_allclose(j_pressure(atm, 0.0), 95000.0, rtol=1e-13)
+    np.testing.assert_allclose(j_altitude(atm, 95000.0), 0.0, atol=1e-8)
+    # With standard ground values it is the standard atmosphere.
+    ref = ISA(h_ground_msl=450.0)
+    std = ISA.from_ground(j_temperature(ref, 0.0), j_pressure(ref, 0.0), 450.0)
+    np.testing.assert_allclose(std.T0, 288.15, rtol=1e-13)
+    np.testing.assert_allclose(std.p0, 101325.0, rtol=1e-12)
+
+
 def test_isa_hydrostatic_balance():
     # dp/dh = -rho g(h), g = g0 (r0 / (r0 + h))^2 (geometric height, inverse-square).
     atm = ISA()
