@@ -134,3 +134,29 @@ def test_vmap_over_schedule_values_equals_loop():
     f = jax.jit(jax.vmap(lambda v: ControlSchedule(TS, v, DD)(3.3)))
     loop = np.stack([ControlSchedule(TS, np.asarray(v), DD)(3.3) for v in vals])
     np.testing.assert_allclose(f(vals), loop, rtol=1e-14)
+
+
+@pytest.mark.slow
+def test_jump_times_let_diffrax_integrate_steps_exactly():
+    # y' = delta(t) with a zero-order-hold schedule: y(t1) is the exact area under the
+    # steps. With jump_ts the adaptive solver steps onto each discontinuity, and the
+    # result is exact to rounding with few rejected steps.
+    import diffrax
+
+    ctrl = ControlSchedule(TS, D, DD, interpolation="previous")
+    term = diffrax.ODETerm(lambda t, y, args: args(t)[0])
+    exact = float(np.sum(D[:-1] * np.diff(TS)) + D[-1] * 1.5)
+    sol = diffrax.diffeqsolve(
+        term,
+        diffrax.Tsit5(),
+        t0=0.0,
+        t1=8.5,
+        dt0=0.1,
+        y0=jnp.array(0.0),
+        args=ctrl,
+        stepsize_controller=diffrax.PIDController(
+            rtol=1e-10, atol=1e-12, jump_ts=ctrl.jump_times()
+        ),
+    )
+    np.testing.assert_allclose(sol.ys[-1], exact, rtol=1e-12)
+    assert int(sol.stats["num_rejected_steps"]) <= 2
