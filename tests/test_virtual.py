@@ -4,6 +4,7 @@ gaps, ground impact, written files and bit-exact regeneration (CLI included)."""
 import dataclasses
 import json
 import os
+import shlex
 
 import jax
 import jax.numpy as jnp
@@ -242,3 +243,33 @@ def test_bundled_planar_record_matches_its_readme_command(repo_root):
     truth = json.loads((folder / "truth.json").read_text())
     assert truth["parameters"]["dCN_dalpha"] == -0.676
     assert sum(f.stat().st_size for f in folder.iterdir()) < 1.5e6
+
+
+def _readme_command(folder):
+    text = (folder / "README.md").read_text()
+    block = text.split("```bash\n", 1)[1].split("\n```", 1)[0]
+    return shlex.split(block)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["planar_seed001", "canopy_drop_60s"])
+def test_bundled_records_regenerate_bit_exactly(name, repo_root, tmp_path, monkeypatch):
+    """Each bundled record's README command, run again, writes identical files."""
+    folder = repo_root / "data/virtual" / name
+    argv = _readme_command(folder)
+    assert argv[:2] == ["kitejax", "make-drop"]
+    i = argv.index("--out")
+    argv[i + 1] = str(tmp_path / name)
+    monkeypatch.chdir(repo_root)
+    assert main(argv[1:]) == 0
+    for f in ("log.csv", "map.toml", "system.toml", "truth.json"):
+        want = (folder / f).read_bytes()
+        got = (tmp_path / name / f).read_bytes()
+        if f == "truth.json":  # the command line names the output folder
+            want = json.loads(want)
+            got = json.loads(got)
+            want.pop("command")
+            got.pop("command")
+            want.pop("description")
+            got.pop("description")
+        assert got == want, f
