@@ -1020,8 +1020,9 @@ def fit(
     if not np.all(np.isfinite(r0)):
         bad = _nonfinite_channels(problem, r0, records, chan_names)
         raise ValueError(
-            f"the residuals are not finite at the start values ({bad}); check y0, the "
-            f"span and the start parameters"
+            f"the residuals are not finite at the start values ({bad}): the "
+            f"simulation failed or reached the ground (termination height) before the "
+            f"last sample; check y0, the span and the start parameters"
         )
 
     history: list[dict] = []
