@@ -140,4 +140,23 @@ from ._virtual import (
     parse_sensors,
 )
 
+# fitting
+# isort: split
+from ._identify import (
+    FitError,
+    FitRecord,
+    FitResult,
+    ParameterSpec,
+    equation_error_start,
+    fit,
+)
+from ._report import channel_metrics, fit_summary, format_table, write_report
+from ._uncertainty import (
+    Uncertainty,
+    analyse,
+    autocorrelation,
+    coloured_middle,
+    profile_likelihood,
+)
+
 __version__ = "0.1.0"
