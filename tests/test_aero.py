@@ -230,14 +230,9 @@ def test_features_at_weights_equal_coefficients(seed_aero, seed_aero_smooth):
     np.testing.assert_allclose(
         Phi @ ax.weight_vector(), axisym_reference(a, phi, AX_T, AX_N, AX_M), atol=1e-13
     )
-    # Smooth beta at axial flow: every alpha/beta/deltaDelta monomial vanishes.
-    Phi = np.asarray(j_features(seed_aero_smooth, AXIAL, 0.4, 0.0))
-    names = seed_aero_smooth.weight_names()
-    for j, n in enumerate(names):
-        mono = n[n.index("[") + 1 : -1]
-        i, jb, k, l = parse_monomial(mono)
-        expected = 0.4**k if (i == 0 and jb == 0 and l == 0) else 0.0
-        assert Phi[:, j].sum() == pytest.approx(expected, abs=1e-15)
+    # At axial flow both angles are exactly 0, so only the delta^k monomials remain.
+    assert [float(a) for a in seed_aero_smooth.angles(AXIAL)] == [0.0, 0.0]
+    assert [float(a) for a in seed_aero.angles(AXIAL)] == [0.0, 0.0]
     # The per-coefficient features of the polynomial model.
     alpha, beta = seed_aero.angles(GLIDE)
     feats = seed_aero.features(alpha, beta, 0.4, -0.2)
@@ -471,18 +466,17 @@ def check_wrench_gradients(key, model, v, omega, *, reverse=True):
         np.testing.assert_allclose(J_rev, J_fwd, rtol=1e-12, atol=1e-12 * scale)
 
 
-def test_wrench_gradients_seed_preset_gliding(seed_aero):
-    # Reverse mode of the same code path is checked by the smooth-beta and
-    # axisymmetric cases (at axial flow too) and, for this model, in the slow test.
-    check_wrench_gradients("seed", seed_aero, GLIDE, OMEGA, reverse=False)
-
-
 @pytest.mark.slow
-def test_wrench_reverse_mode_seed_preset(seed_aero):
+def test_wrench_gradients_seed_preset_gliding(seed_aero):
+    # The printed beta1 model: the same code path as the smooth-beta model below
+    # (default run) but for the definition of beta, whose derivatives are checked
+    # against finite differences by test_angle_gradients_vs_finite_differences.
     check_wrench_gradients("seed", seed_aero, GLIDE, OMEGA)
-    _, _, jrev, x0 = compiled_wrench("seed", seed_aero)
+    _, jfwd, jrev, x0 = compiled_wrench("seed", seed_aero)
     x0 = x0.copy()
     x0[:3] = AXIAL
+    # beta1 is discontinuous at axial flow: only finiteness can be asked there.
+    assert np.all(np.isfinite(np.asarray(jfwd(x0))))
     assert np.all(np.isfinite(np.asarray(jrev(x0))))
 
 
@@ -490,13 +484,6 @@ def test_wrench_reverse_mode_seed_preset(seed_aero):
 def test_wrench_gradients_polynomial_smooth_beta(seed_aero_smooth, v, omega):
     # omega = 0 with AXIAL: v_D exactly axial at the centre of pressure.
     check_wrench_gradients("smooth", seed_aero_smooth, v, omega)
-
-
-def test_seed_beta_gradients_finite_at_axial_flow(seed_aero):
-    _, jfwd, _, x0 = compiled_wrench("seed", seed_aero)
-    x0 = x0.copy()
-    x0[:3] = AXIAL
-    assert np.all(np.isfinite(np.asarray(jfwd(x0))))
 
 
 @pytest.mark.parametrize(

@@ -123,27 +123,25 @@ def test_isa_hydrostatic_balance():
 
 def test_isa_parameter_gradients_vs_finite_differences():
     h = 2500.0
-    atm = ISA()
     names = ("h_ground_msl", "T0", "p0", "lapse")
     steps = np.array([1e-2, 1e-3, 1.0, 1e-7])
 
     def rho_of(x):
         return ISA(*x).density(h)
 
-    x0 = np.array([float(getattr(atm, n)) for n in names])
-    g = np.asarray(jax.jit(jax.grad(rho_of))(x0))
-    jrho = jax.jit(rho_of)
+    x0 = np.array([float(getattr(ISA(), n)) for n in names])
+    vg = jax.jit(jax.value_and_grad(rho_of))
+    g = np.asarray(vg(x0)[1])
     for i in range(4):
         e = np.zeros(4)
         e[i] = steps[i]
-        num = (float(jrho(x0 + e)) - float(jrho(x0 - e))) / (2 * steps[i])
+        num = (float(vg(x0 + e)[0]) - float(vg(x0 - e)[0])) / (2 * steps[i])
         np.testing.assert_allclose(g[i], num, rtol=1e-6, atol=1e-12)
     # Gradient of the barometric inverse in p.
-    atm = ISA()
+    alt = jax.jit(jax.value_and_grad(lambda p: ISA().altitude(p)))
     p = 70000.0
-    np.testing.assert_allclose(
-        jax.grad(atm.altitude)(p), fd(atm.altitude, p, 1.0), rtol=1e-7
-    )
+    num = (float(alt(p + 1.0)[0]) - float(alt(p - 1.0)[0])) / 2.0
+    np.testing.assert_allclose(alt(p)[1], num, rtol=1e-7)
 
 
 def test_constant_density_and_refs():

@@ -62,17 +62,20 @@ def test_gradients_in_values_vs_finite_differences(interpolation):
         u = ctrl(t)
         return u[0] ** 2 + 3.0 * u[1]
 
-    vals = jnp.asarray(np.stack([D, DD]))
+    vals = np.stack([D, DD])
     g = jax.jit(jax.grad(loss))
+    jloss = jax.jit(loss)
+    h = 1e-6
     for t in [0.4, 2.5, 3.2, 8.0]:
         grad = np.asarray(g(vals, t))
-        h = 1e-6
         num = np.zeros_like(grad)
         for i in range(2):
             for j in range(TS.size):
                 e = np.zeros_like(grad)
                 e[i, j] = h
-                num[i, j] = (loss(vals + e, t) - loss(vals - e, t)) / (2 * h)
+                num[i, j] = (float(jloss(vals + e, t)) - float(jloss(vals - e, t))) / (
+                    2 * h
+                )
         np.testing.assert_allclose(grad, num, atol=1e-8)
 
 

@@ -188,15 +188,13 @@ def test_euler_gimbal_lock_reconstructs_rotation(pitch):
 
 
 def test_hanging_canopy_points_down():
-    R = np.asarray(seed_angles_to_dcm(0.0, 0.0, 0.0))
+    R = np.asarray(j_s2d(0.0, 0.0, 0.0))
     np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], atol=1e-15)
-    q = quat_from_seed_angles(0.0, 0.0, 0.0)
-    np.testing.assert_allclose(
-        quat_rotate(q, jnp.array([1.0, 0, 0])), [0, 0, 1], atol=1e-15
-    )
+    q = j_qfs(0.0, 0.0, 0.0)
+    np.testing.assert_allclose(j_rot(q, jnp.array([1.0, 0, 0])), [0, 0, 1], atol=1e-15)
     # Heading phi yaws the glide-plane axis y_body (A's y axis, East at phi = 0).
     phi = 0.6
-    R = np.asarray(seed_angles_to_dcm(0.0, 0.0, phi))
+    R = np.asarray(j_s2d(0.0, 0.0, phi))
     np.testing.assert_allclose(
         R @ [0, 1.0, 0], [-np.sin(phi), np.cos(phi), 0], atol=1e-15
     )
@@ -207,7 +205,7 @@ def test_theta_swings_axis_in_glide_plane():
     # theta (roll of A about its x = -z_body axis) tilts the canopy axis within the
     # body's x-y plane: the glide plane's normal z_body stays horizontal.
     theta = 0.3
-    R = np.asarray(seed_angles_to_dcm(theta, 0.0, 0.0))
+    R = np.asarray(j_s2d(theta, 0.0, 0.0))
     np.testing.assert_allclose(R @ [0, 0, 1.0], [-1.0, 0, 0], atol=1e-15)
     np.testing.assert_allclose(
         R @ [1.0, 0, 0], [0, -np.sin(theta), np.cos(theta)], atol=1e-15
@@ -346,4 +344,15 @@ def test_gradients_of_conversions_vs_finite_differences(f, x):
     jf, jfwd, jrev = compiled(f)
     fd = fd_jacobian(jf, x)
     np.testing.assert_allclose(jfwd(x), fd, atol=1e-8)
-    np.testing.assert_allclose(jrev(x), fd, atol=1e-8)
+    if f is not dcm_to_quat_flat:  # its reverse mode (slow to compile): slow test
+        np.testing.assert_allclose(jrev(x), fd, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_dcm_to_quat_reverse_mode():
+    jf, _, jrev = compiled(dcm_to_quat_flat)
+    for x in (
+        np.asarray(euler321_to_dcm(0.4, 0.2, -2.9)).ravel(),
+        np.asarray(euler321_to_dcm(0.4, 0.2, 0.3)).ravel(),
+    ):
+        np.testing.assert_allclose(jrev(x), fd_jacobian(jf, x), atol=1e-8)
