@@ -673,6 +673,13 @@ def seed_main_canopy_aero(
     The centre of pressure is on the axis at `l_D` from the koush, on the canopy side:
     `r_D = (-l_D, 0, 0)`.
 
+    Domain: the seed's structure describes gliding flight (`alpha1 > 0`, `v_Dy > 0`).
+    At purely axial flow the odd powers of `alpha1 = |v_perp| / v_x` make the
+    coefficients non-differentiable (a cone; the returned gradient is the symmetric
+    subgradient 0) and the printed `beta1` is undefined, so a linearisation of this
+    preset about a purely axial state is not meaningful: trim it in gliding flight, or
+    use [`AxisymmetricAero`][], which is smooth at axial flow.
+
     **Arguments:**
 
     - `S`: reference area (m^2).
