@@ -133,6 +133,7 @@ def analyse(
     *,
     max_lag: int | None = None,
     rank_tol: float = 1e-6,
+    weak_tol: float = 1e-3,
     corr_flag: float = 0.9,
 ) -> Uncertainty:
     """Uncertainty of a [`FitResult`][kitejax.FitResult].
@@ -143,7 +144,8 @@ def analyse(
       and `result.residual_layout`).
     - `max_lag`: force the lag window of the coloured correction (None: automatic).
     - `rank_tol`: singular values of the column-normalised Jacobian below
-      `rank_tol * max` are reported as unidentifiable directions.
+      `rank_tol * max` are reported as unidentifiable directions (`null_directions`),
+      those below `weak_tol * max` as poorly identifiable ones (warnings).
     - `corr_flag`: |r| above this is flagged.
 
     **Returns:** an [`Uncertainty`][].
@@ -208,17 +210,26 @@ def analyse(
             f"parameter {zc!r} has no influence on the fitted channels (zero "
             f"sensitivity): it cannot be identified from these data"
         )
-    for i in np.flatnonzero(sv < rank_tol * sv[0]):
+    for i in np.flatnonzero(sv < weak_tol * sv[0]):
+        # Right singular vectors of the column-scaled Jacobian: directions in
+        # (parameter / its sensitivity) space along which the cost hardly changes.
         v = Vt[i]
         order = np.argsort(-np.abs(v))
         combo = [(names_all[q], float(v[q])) for q in order if abs(v[q]) > 0.1]
-        nulls.append(combo)
         terms = " ".join(f"{c:+.2f}*{nm}" for nm, c in combo[:6])
-        warnings.append(
-            f"unidentifiable combination (singular value {sv[i] / sv[0]:.1e} of the "
-            f"largest): {terms} — the data cannot separate these parameters; fix some of "
-            f"them or add excitation (manoeuvres, swings, control steps)"
-        )
+        if sv[i] < rank_tol * sv[0]:
+            nulls.append(combo)
+            warnings.append(
+                f"unidentifiable combination (singular value {sv[i] / sv[0]:.1e} of "
+                f"the largest): {terms} — the data cannot separate these parameters; "
+                f"fix some of them or add excitation (manoeuvres, swings, control steps)"
+            )
+        else:
+            warnings.append(
+                f"poorly identifiable combination (singular value {sv[i] / sv[0]:.1e} "
+                f"of the largest, coefficients of the column-scaled parameters): "
+                f"{terms} — these parameters are separated only weakly by the data"
+            )
     for a, b, r in high:
         warnings.append(f"high correlation r = {r:+.3f} between {a!r} and {b!r}")
     with np.errstate(invalid="ignore", divide="ignore"):
