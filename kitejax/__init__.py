@@ -53,6 +53,7 @@ from ._aero import (
     AxisymmetricAero,
     PolynomialAero,
     PolynomialCoefficient,
+    glide_plane_angle_of_attack,
     monomial_name,
     parse_monomial,
     seed_angles,

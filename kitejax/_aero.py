@@ -20,7 +20,8 @@ Angles of the flow:
 - the seed's sideslip `beta1 = atan(v_z / v_y)` as printed: it jumps by `pi` where
   `v_y` changes sign, so the seed's model assumes gliding flight with `v_y` of one sign
   ([`seed_beta_domain_ok`][] flags states that leave that domain);
-- a smooth sideslip `asin(v_z / |v_D|)` for general use.
+- a smooth sideslip `asin(v_z / |v_D|)` and a signed glide-plane angle of attack
+  `atan2(v_y, v_x)` for general use (both smooth at axial flow).
 
 All are numerically safe: finite values and finite gradients at purely axial flow
 `v_D = (V, 0, 0)` (the nominal descent) and at zero airspeed, by the double-`where`
@@ -58,6 +59,7 @@ __all__ = [
     "AbstractLinearCanopyAero",
     "AxisymmetricAero",
     "COEFFICIENT_NAMES",
+    "glide_plane_angle_of_attack",
     "PolynomialAero",
     "PolynomialCoefficient",
     "monomial_name",
@@ -148,6 +150,22 @@ def seed_beta_domain_ok(
     """
     v = jnp.asarray(v_D)
     return sign * v[1] > min_ratio * _safe_sqrt(jnp.dot(v, v))
+
+
+def glide_plane_angle_of_attack(v_D: Float[ArrayLike, "3"]) -> Scalar:
+    """Signed angle of attack in the glide plane, `atan2(v_y, v_x)` (rad, in
+    `(-pi, pi]`): the angle of the flow's projection on the `x-y` plane from the axis.
+    Smooth at axial flow (unlike `alpha1`) and odd in `v_y`; 0 with zero gradient at
+    zero in-plane airspeed.
+
+    **Arguments:**
+
+    - `v_D`: velocity of the centre of pressure relative to the air, body axes.
+
+    **Returns:** the angle.
+    """
+    v = jnp.asarray(v_D)
+    return _safe_atan2(v[1], v[0])
 
 
 def smooth_sideslip(v_D: Float[ArrayLike, "3"]) -> Scalar:
@@ -484,7 +502,7 @@ def _nominal_diameter(S):
 
 class PolynomialAero(AbstractLinearCanopyAero):
     """General monomial model: each of `C_x, C_y, C_z, m_x, m_y, m_z` is a
-    [`PolynomialCoefficient`][] in `(alpha1, beta, delta, deltaDelta)`.
+    [`PolynomialCoefficient`][] in `(alpha, beta, delta, deltaDelta)`.
 
     **Arguments:**
 
@@ -497,8 +515,13 @@ class PolynomialAero(AbstractLinearCanopyAero):
     - `r_D`: centre of pressure in body axes (m), default the origin.
     - `beta`: `"smooth"` (default; `asin(v_z / |v_D|)`) or `"seed"` (the printed
       `atan(v_z / v_y)`, valid for `v_y` of one sign, see [`seed_beta_domain_ok`][]).
+    - `alpha`: `"total"` (default; the seed's `alpha1`, in `[0, pi]`, a cone at axial
+      flow) or `"plane"` (the signed angle of attack in the glide plane,
+      [`glide_plane_angle_of_attack`][] `= atan2(v_y, v_x)`). With `alpha="plane"` and
+      `beta="smooth"` every coefficient is a smooth function of `v_D` at axial flow too
+      (the choice for models that are trimmed or linearised about a vertical descent).
 
-    With `beta` odd under the mirror `v_z -> -v_z` and `alpha1` even, a model is
+    With `beta` odd under the mirror `v_z -> -v_z` and `alpha` even, a model is
     symmetric about the glide plane when `C_x, C_y, m_z` contain only even total powers
     of `(beta, deltaDelta)` and `C_z, m_x, m_y` only odd ones.
     """
@@ -513,6 +536,7 @@ class PolynomialAero(AbstractLinearCanopyAero):
     m_y: PolynomialCoefficient
     m_z: PolynomialCoefficient
     beta: Literal["seed", "smooth"] = eqx.field(static=True)
+    alpha: Literal["total", "plane"] = eqx.field(static=True)
 
     def __init__(
         self,
@@ -527,10 +551,15 @@ class PolynomialAero(AbstractLinearCanopyAero):
         L: ArrayLike | None = None,
         r_D: ArrayLike = (0.0, 0.0, 0.0),
         beta: Literal["seed", "smooth"] = "smooth",
+        alpha: Literal["total", "plane"] = "total",
     ):
         if beta not in ("seed", "smooth"):
             raise ValueError(
                 f"PolynomialAero.beta must be 'seed' or 'smooth', got {beta!r}"
+            )
+        if alpha not in ("total", "plane"):
+            raise ValueError(
+                f"PolynomialAero.alpha must be 'total' or 'plane', got {alpha!r}"
             )
         self.S = _positive_scalar("PolynomialAero.S", S)
         self.L = _positive_scalar(
@@ -562,15 +591,19 @@ class PolynomialAero(AbstractLinearCanopyAero):
         self.m_y = coeffs["m_y"]
         self.m_z = coeffs["m_z"]
         self.beta = beta
+        self.alpha = alpha
 
     def _coeffs(self) -> tuple[PolynomialCoefficient, ...]:
         return (self.C_x, self.C_y, self.C_z, self.m_x, self.m_y, self.m_z)
 
     def angles(self, v_D: Float[ArrayLike, "3"]) -> tuple[Scalar, Scalar]:
-        """`(alpha1, beta)` used by this model (beta per the `beta` option)."""
-        if self.beta == "seed":
-            return seed_angles(v_D)
-        return total_angle_of_attack(v_D), smooth_sideslip(v_D)
+        """`(alpha, beta)` used by this model (per its `alpha` and `beta` options)."""
+        if self.alpha == "plane":
+            alpha = glide_plane_angle_of_attack(v_D)
+        else:
+            alpha = total_angle_of_attack(v_D)
+        beta = seed_angles(v_D)[1] if self.beta == "seed" else smooth_sideslip(v_D)
+        return alpha, beta
 
     def features(
         self, alpha: ArrayLike, beta: ArrayLike, delta: ArrayLike, delta_delta: ArrayLike

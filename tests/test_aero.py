@@ -15,6 +15,7 @@ from kitejax._aero import (
     AxisymmetricAero,
     PolynomialAero,
     PolynomialCoefficient,
+    glide_plane_angle_of_attack,
     monomial_name,
     parse_monomial,
     seed_angles,
@@ -45,7 +46,15 @@ j_features = _compiled_method("feature_matrix")
 
 def angles_vec(v):
     a, b = seed_angles(v)
-    return jnp.stack([a, b, smooth_sideslip(v), total_angle_of_attack(v)])
+    return jnp.stack(
+        [
+            a,
+            b,
+            smooth_sideslip(v),
+            total_angle_of_attack(v),
+            glide_plane_angle_of_attack(v),
+        ]
+    )
 
 
 j_angles = jax.jit(angles_vec)
@@ -71,7 +80,8 @@ def fd_jac(f, x, h):
 )
 def test_angle_values(v):
     v = np.asarray(v)
-    a, b, bs, alpha = np.asarray(j_angles(v))
+    a, b, bs, alpha, ap = np.asarray(j_angles(v))
+    np.testing.assert_allclose(ap, np.arctan2(v[1], v[0]), atol=1e-15)
     np.testing.assert_allclose(a, np.arctan2(np.hypot(v[1], v[2]), v[0]), atol=1e-15)
     np.testing.assert_allclose(alpha, a, atol=0)
     expected_b = np.arctan(v[2] / v[1]) if v[1] != 0 else np.sign(v[2]) * np.pi / 2
@@ -95,12 +105,14 @@ def test_angles_safe_at_axial_flow_and_rest(v):
         assert np.all(np.isfinite(np.asarray(jac)))
     if v[0] > 0:
         np.testing.assert_allclose(vals, 0.0, atol=0)
-        # alpha1 (a cone) and the smooth sideslip: central differences agree there.
+        # alpha1 (a cone), the smooth sideslip and the glide-plane angle: central
+        # differences agree there.
         num = fd_jac(j_angles, np.asarray(v), 1e-6)
         np.testing.assert_allclose(
-            np.asarray(j_angles_jac(v))[[0, 2, 3]], num[[0, 2, 3]], atol=1e-8
+            np.asarray(j_angles_jac(v))[[0, 2, 3, 4]], num[[0, 2, 3, 4]], atol=1e-8
         )
         np.testing.assert_allclose(j_angles_jac(v)[2], [0.0, 0.0, 1.0 / 12.0], atol=1e-15)
+        np.testing.assert_allclose(j_angles_jac(v)[4], [0.0, 1.0 / 12.0, 0.0], atol=1e-15)
 
 
 def test_seed_beta_domain_flag():
@@ -486,6 +498,24 @@ def test_wrench_gradients_polynomial_smooth_beta(seed_aero_smooth, v, omega):
     check_wrench_gradients("smooth", seed_aero_smooth, v, omega)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("v, omega", [(AXIAL, np.zeros(3)), (AXIAL, OMEGA)])
+def test_wrench_gradients_glide_plane_alpha_at_axial_flow(v, omega):
+    # alpha = atan2(v_y, v_x), smooth beta: all monomials smooth at axial flow.
+    model = PolynomialAero(
+        4.0,
+        {"const": 0.9, "a2": -0.5, "b2": 0.2, "d1": 0.1},
+        {"a1": 1.2, "a3": -0.4, "a1d1": 0.3},
+        {"b1": -0.6, "dd1": 0.2, "a1b1": 0.1},
+        {"b1": 0.05, "dd1": -0.02},
+        {"b1": -0.3, "a2b1": 0.1},
+        {"a1": -0.4, "const": 0.01},
+        r_D=[-2.0, 0.0, 0.0],
+        alpha="plane",
+    )
+    check_wrench_gradients("plane", model, v, omega)
+
+
 @pytest.mark.parametrize(
     "v, omega", [(AXIAL, np.zeros(3)), (AXIAL, OMEGA), (GLIDE, OMEGA)]
 )
@@ -515,6 +545,7 @@ def test_vmap_over_weights_equals_loop(ax_aero):
         (lambda: PolynomialAero(1.0, L=-1.0), r"PolynomialAero.L must be finite and > 0"),
         (lambda: PolynomialAero(1.0, r_D=[0.0, 1.0]), r"r_D must have shape \(3,\)"),
         (lambda: PolynomialAero(1.0, beta="atan"), r"'seed' or 'smooth', got 'atan'"),
+        (lambda: PolynomialAero(1.0, alpha="x"), r"'total' or 'plane', got 'x'"),
         (
             lambda: PolynomialAero(1.0, C_x=PolynomialCoefficient("C_y", [(0, 0, 0, 0)])),
             r"PolynomialAero.C_x was given a coefficient named 'C_y'",
