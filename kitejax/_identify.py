@@ -318,6 +318,7 @@ class _SimConfig:
     adjoint: str = "forward"
     continuity_weight: float = 1e3
     solver: Any = None
+    stop_at_ground: bool = False
 
 
 def _set_unknowns(root: _Root, unknowns: Sequence[_Unknown], values) -> _Root:
@@ -351,6 +352,7 @@ def _simulate_record(root: _Root, k: int, data: _RecordData, cfg: _SimConfig):
             max_steps=cfg.max_steps,
             adjoint=cfg.adjoint,
             jump_ts=data.jump_ts,
+            stop_at_ground=cfg.stop_at_ground,
         )
         return sol.ys, sol.y_end, sol.success
 
@@ -697,18 +699,43 @@ class FitResult:
 
 
 @eqx.filter_jit
+def _evaluate_compiled(fn, theta, weights):
+    """(per-record predictions, weighted residuals, their Jacobian) in ONE compiled
+    function: with forward mode the primal is computed once alongside the tangents, and
+    a single compilation of the (expensive) simulation serves every evaluation outside
+    the solver step."""
+
+    def f(th):
+        r = fn(th, weights)[0]
+        return r, (fn.problem.predictions(th), r)
+
+    J, (preds, r) = jax.jacfwd(f, has_aux=True)(theta)
+    return preds, r, J
+
+
+_EVAL_MEMO: dict = {}
+
+
 def _evaluate_jit(fn, theta, weights):
-    """(per-record predictions, weighted residual vector) in one compiled function."""
-    return fn.problem.predictions(theta), fn(theta, weights)[0]
+    """Memoised [`_evaluate_compiled`][] (the driver asks for residual, Jacobian and
+    predictions at the same point in several places)."""
+    key = (
+        id(fn),
+        np.asarray(theta).tobytes(),
+        tuple(np.asarray(w).tobytes() for w in jax.tree_util.tree_leaves(weights)),
+    )
+    if key not in _EVAL_MEMO:
+        _EVAL_MEMO.clear()
+        _EVAL_MEMO[key] = (fn, _evaluate_compiled(fn, theta, weights))
+    return _EVAL_MEMO[key][1]
 
 
 def _residual_jit(fn, theta, weights):
     return _evaluate_jit(fn, theta, weights)[1]
 
 
-@eqx.filter_jit
 def _jacobian_jit(fn, theta, weights):
-    return jax.jacfwd(lambda th: fn(th, weights)[0])(theta)
+    return _evaluate_jit(fn, theta, weights)[2]
 
 
 @eqx.filter_jit
@@ -801,6 +828,7 @@ def fit(
     max_sim_steps: int = 50_000,
     solver=None,
     continuity_weight: float = 1e3,
+    stop_at_ground: bool = False,
     learning_rate: float = 1e-2,
     fd_step: float = 1e-6,
     uncertainty: bool = True,
@@ -832,6 +860,9 @@ def fit(
     - `rtol`, `atol`, `max_sim_steps`, `solver`: ODE integration settings.
     - `continuity_weight`: weight of the multiple-shooting continuity residuals (per
       state, relative to the state's scale).
+    - `stop_at_ground`: end the simulations at the system's termination height. Off by
+      default: fitted records end above the ground, and the ground-impact event
+      (a root find inside every step) roughly doubles the compile time.
     - `uncertainty`: run `kitejax._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
       result with a non-converged status.
@@ -877,9 +908,10 @@ def fit(
         rtol=rtol,
         atol=atol,
         max_steps=max_sim_steps,
-        adjoint="recursive" if method == "adam" else "forward",
+        adjoint="forward",
         continuity_weight=continuity_weight,
         solver=solver,
+        stop_at_ground=stop_at_ground,
     )
 
     # Data grids (segments need state scales from a start simulation: use 1 first).
@@ -1039,8 +1071,15 @@ def fit(
         if not np.all(np.isfinite(r_here)):
             raise ValueError("non-finite residuals after noise re-estimation")
         if method == "adam":
+            # optax needs reverse-mode gradients: the same problem with diffrax's
+            # recursive-checkpoint adjoint (evaluations keep the forward-mode one).
+            lsq_rev = _LSQFn(
+                dataclasses.replace(
+                    problem, cfg=dataclasses.replace(cfg, adjoint="recursive")
+                )
+            )
             theta, st, msg, its, nev, gc = _run_adam(
-                lsq,
+                lsq_rev,
                 theta,
                 w,
                 max_steps,
