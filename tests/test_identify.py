@@ -275,3 +275,17 @@ def test_joint_fit_with_multiple_shooting_and_prior():
     assert np.all(np.abs(z) < 4), z
     # Continuity residuals: the segments join up.
     assert any(name == "#continuity" for _, name, *_ in res.residual_layout)
+
+
+@pytest.mark.slow
+def test_profile_likelihood_matches_crb_on_linear_model(base_fit):
+    from kitejax._uncertainty import profile_likelihood
+
+    res = base_fit
+    i = res.names.index("c1")
+    v, s = res.values[i], res.uncertainty.std[i]
+    prof = profile_likelihood(res, "c1", v + s * np.array([-2.5, -1.0, 0.0, 1.0, 2.5]))
+    # Linear model: the profile is exactly quadratic, delta chi2 = ((c - c_hat)/s)^2.
+    np.testing.assert_allclose(prof["delta_chi2"], [6.25, 1.0, 0.0, 1.0, 6.25], atol=2e-3)
+    lo, hi = prof["interval95"]
+    assert lo == pytest.approx(v - s) and hi == pytest.approx(v + s)
