@@ -73,6 +73,9 @@ class SensorSpec:
       `markov_sigma` is zero);
     - `latency` (s), `quantum` (SI step, 0 = none);
     - `gap_rate` (outages per second), `gap_length` (mean outage length, s);
+      `gap_group`: sensors with the same non-empty group share their outages (one
+      receiver: GNSS position and velocity drop out together), drawn from the first
+      member's settings;
     - `sensor`: placement; `units`: SI unit names for `output:` kinds.
     """
 
@@ -90,6 +93,7 @@ class SensorSpec:
     gap_length: float = 0.5
     sensor: SensorPlacement | None = None
     units: tuple[str, ...] = ()
+    gap_group: str = ""
 
     @property
     def dim(self) -> int:
@@ -108,6 +112,7 @@ class SensorSpec:
             "quantum": self.quantum,
             "gap_rate": self.gap_rate,
             "gap_length": self.gap_length,
+            "gap_group": self.gap_group,
         }
         if self.sensor is not None:
             out["sensor"] = {
@@ -136,6 +141,7 @@ SENSOR_PRESETS: dict[str, tuple[SensorSpec, ...]] = {
             quantum=0.001,
             gap_rate=0.01,
             gap_length=1.0,
+            gap_group="gnss",
             sensor=SensorPlacement(position=np.array([1.0, 0.0, 0.0])),
         ),
         SensorSpec(
@@ -147,6 +153,7 @@ SENSOR_PRESETS: dict[str, tuple[SensorSpec, ...]] = {
             quantum=0.001,
             gap_rate=0.01,
             gap_length=1.0,
+            gap_group="gnss",
             sensor=SensorPlacement(position=np.array([1.0, 0.0, 0.0])),
         ),
     ),
@@ -160,6 +167,7 @@ SENSOR_PRESETS: dict[str, tuple[SensorSpec, ...]] = {
             quantum=0.01 * _DEG,
             gap_rate=0.002,
             gap_length=0.05,
+            gap_group="imu",
             sensor=SensorPlacement(position=np.array([1.1, 0.05, 0.0])),
         ),
         SensorSpec(
@@ -171,6 +179,7 @@ SENSOR_PRESETS: dict[str, tuple[SensorSpec, ...]] = {
             quantum=0.005,
             gap_rate=0.002,
             gap_length=0.05,
+            gap_group="imu",
             sensor=SensorPlacement(position=np.array([1.1, 0.05, 0.0])),
         ),
     ),
@@ -244,6 +253,7 @@ def _parse_sensor_table(name: str, sec: Section) -> SensorSpec:
         gap_length=sec.get_float("gap_length", 0.5, positive=True),
         sensor=_parse_sensor(sec.sub("sensor")) if "sensor" in sec else None,
         units=units,
+        gap_group=sec.get_str("gap_group", ""),
     )
     if "sensor" not in sec:
         sec.get_any("sensor", None)
@@ -347,18 +357,16 @@ def _gauss_markov(rng, n: int, dt: np.ndarray, sigma: np.ndarray, tau: float):
     return x
 
 
-def _gaps(rng, t: np.ndarray, rate: float, mean_length: float) -> np.ndarray:
-    """Boolean mask (n,) of samples inside random outages."""
-    mask = np.zeros(t.shape[0], dtype=bool)
-    if rate <= 0 or t.shape[0] == 0:
-        return mask
-    span = t[-1] - t[0]
+def _outages(rng, t0: float, t1: float, rate: float, mean_length: float):
+    """Outage intervals `[start, end)` on `[t0, t1]`: a Poisson process of starts with
+    `rate` per second and exponential durations of mean `mean_length`."""
+    if rate <= 0 or not t1 > t0:
+        return np.zeros(0), np.zeros(0)
+    span = t1 - t0
     n_gaps = rng.poisson(rate * span)
-    starts = t[0] + rng.uniform(0.0, span, n_gaps)
+    starts = np.sort(t0 + rng.uniform(0.0, span, n_gaps))
     lengths = rng.exponential(mean_length, n_gaps)
-    for s, L in zip(np.sort(starts), lengths, strict=True):
-        mask |= (t >= s) & (t < s + L)
-    return mask
+    return starts, starts + lengths
 
 
 # --------------------------------------------------------------------------------------
@@ -531,6 +539,10 @@ def make_virtual_log(
     # 2. measurements, noise, quantisation, gaps.
     root_ss = np.random.SeedSequence(seed)
     streams = root_ss.spawn(len(suite.sensors))
+    # shared outages: one stream per group, spawned after the sensors' own streams
+    groups = sorted({s.gap_group for s in suite.sensors if s.gap_group})
+    group_ss = dict(zip(groups, root_ss.spawn(len(groups)), strict=True))
+    group_gaps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     columns: dict[str, list[str]] = {}
     rows: dict[int, dict[str, float]] = {}
     truth_sensors: dict[str, Any] = {}
@@ -587,7 +599,21 @@ def make_virtual_log(
             z = z / np.linalg.norm(z, axis=1, keepdims=True)
         if spec.quantum > 0:
             z = np.round(z / spec.quantum) * spec.quantum
-        gap = _gaps(rng, st / _GRID, spec.gap_rate, spec.gap_length)
+        if spec.gap_group:
+            if spec.gap_group not in group_gaps:
+                grng = np.random.default_rng(group_ss[spec.gap_group])
+                group_gaps[spec.gap_group] = _outages(
+                    grng, t0, t_end + spec.latency, spec.gap_rate, spec.gap_length
+                )
+            starts, ends = group_gaps[spec.gap_group]
+        else:
+            starts, ends = _outages(
+                rng, t0, t_end + spec.latency, spec.gap_rate, spec.gap_length
+            )
+        tt = st / _GRID
+        gap = np.zeros(tt.shape[0], dtype=bool)
+        for a, b in zip(starts, ends, strict=True):
+            gap |= (tt >= a) & (tt < b)
         z[gap] = np.nan
         comps = default_components(spec.kind, d)[0]
         cols = [spec.name] if d == 1 else [f"{spec.name}_{c}" for c in comps]

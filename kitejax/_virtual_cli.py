@@ -1,10 +1,13 @@
 """`kitejax make-drop SYSTEM --out DIR [--seed N] [--t1 T] [--sensors FILE]`.
 
-Simulates a scenario and records it with virtual sensors
-(`kitejax._virtual.make_virtual_log`). The scenario (release state, controls, end time)
-is the sensor file's `[scenario]` table if it has one (rigid-body systems with
-`initial_state`, such as the canopy with payload), else the system file's own (the
-planar system's `[initial]` and `[simulation]`). `--t1` overrides the end time.
+Simulates the system file's own scenario (its initial state and controls, as
+`kitejax simulate` reads them) and records it with virtual sensors
+(`kitejax._virtual.make_virtual_log`). A `[scenario]` table in the sensor file changes
+the scenario without editing the system file: its `t1` sets the end time and each of
+its sub-tables (e.g. `[scenario.initial]`, `[scenario.controls]`, in the system file's
+own syntax) replaces the system file's table of that name. The written `system.toml`
+is the system file with those replacements, so a fit of the record simulates exactly
+what generated it. `--t1` overrides the end time.
 Default sensors: the presets `gnss-10hz`, `imu-100hz` and `baro-20hz` (rigid-body
 systems); systems without rigid-body outputs (the planar system) need a `--sensors` file
 with `output:` channels.
@@ -13,15 +16,18 @@ with `output:` channels.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import re
 import shlex
 import sys
+import tomllib
 from typing import Any
 
 from ._atomic import check_not_input
 from ._system_file import load_system, system_kind
-from ._toml import ConfigError, Section, TomlDoc, load_toml
+from ._toml import ConfigError, TomlDoc, loads_toml
 
 __all__ = ["make_drop_command", "scenario_from_doc"]
 
@@ -43,80 +49,65 @@ def _planar_scenario(system, doc: TomlDoc):
 
 
 def _canopy_scenario(system, doc: TomlDoc):
-    # Helper B's canopy module reads the system file's initial state, controls and
-    # end time; use its reader so that make-drop and `kitejax simulate` agree.
-    from . import _canopy_io
+    # The canopy module reads the file's [initial], [controls] and [simulate] tables;
+    # using its reader keeps make-drop and `kitejax simulate` on the same scenario.
+    from ._canopy_io import load_case
 
-    reader = getattr(_canopy_io, "read_scenario", None)
-    if reader is None:
-        raise ConfigError(
-            f"{doc.path}: give the release state and controls in a [scenario] table "
-            f"of the --sensors file (see README, virtual drop tests)"
-        )
-    sc = reader(system, doc)
-    return sc.y0, float(getattr(sc, "t0", 0.0)), sc.t1, sc.controls
+    case = load_case(doc)
+    return case.y0, 0.0, case.t1, case.controls
 
 
-def _rigid_scenario(system, sec: Section):
-    """`[scenario]` of a sensor file for rigid-body systems with `initial_state`:
-    `position_ned` (m), `seed_angles_deg` or `euler321_deg`, `v_body` or
-    `velocity_ned` (m/s), `omega_body_deg` (deg/s), `t1` (s) and
-    `[scenario.controls]` with breakpoints `t`, `delta`, `delta_delta` and
-    `interpolation` ("previous": steps, default; or "linear")."""
-    import numpy as np
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {v!r} to TOML")
 
-    from ._controls import ControlSchedule
 
-    init = getattr(system, "initial_state", None)
-    if init is None:
-        raise sec.error(
-            f"[scenario] needs a rigid-body system with initial_state(); "
-            f"{type(system).__name__} takes its initial state from its system file"
-        )
-    pos = sec.get_floats("position_ned", [0.0, 0.0, -1000.0], length=3)
-    if "seed_angles_deg" in sec and "euler321_deg" in sec:
-        raise sec.error("give seed_angles_deg or euler321_deg, not both")
-    kw: dict[str, Any] = {}
-    if "euler321_deg" in sec:
-        kw["euler321"] = np.radians(sec.get_floats("euler321_deg", length=3))
-        sec.get_any("seed_angles_deg", None)
-    else:
-        kw["seed_angles"] = np.radians(
-            sec.get_floats("seed_angles_deg", [0.0, 0.0, 0.0], length=3)
-        )
-        sec.get_any("euler321_deg", None)
-    if "v_body" in sec and "velocity_ned" in sec:
-        raise sec.error("give v_body or velocity_ned, not both")
-    if "v_body" in sec:
-        kw["v_body"] = sec.get_floats("v_body", length=3)
-    if "velocity_ned" in sec:
-        kw["velocity_ned"] = sec.get_floats("velocity_ned", length=3)
-    sec.get_any("v_body", None)
-    sec.get_any("velocity_ned", None)
-    kw["omega_body"] = np.radians(
-        sec.get_floats("omega_body_deg", [0.0, 0.0, 0.0], length=3)
-    )
-    t1 = sec.get_float("t1", None, positive=True)
-    controls = None
-    if "controls" in sec:
-        c = sec.sub("controls")
-        ts = c.get_floats("t")
-        delta = c.get_floats("delta", length=len(ts))
-        dd = c.get_floats("delta_delta", [0.0] * len(ts), length=len(ts))
-        interp = c.get_str("interpolation", "previous", choices=("previous", "linear"))
-        c.finish()
-        try:
-            controls = ControlSchedule(ts, delta, dd, interpolation=interp)
-        except ValueError as e:
-            raise c.error(str(e)) from None
-    else:
-        sec.get_any("controls", None)
-    sec.finish()
-    try:
-        y0 = init(pos, **kw)
-    except ValueError as e:
-        raise sec.error(str(e)) from None
-    return y0, 0.0, t1, controls
+def _with_overrides(text: str, path: str, overrides: dict[str, dict]) -> str:
+    """The system file's text with whole tables replaced by the scenario's.
+
+    Each table named in `overrides` (and its sub-tables) is cut from the text and
+    written anew at its end; the result is parsed back and checked table by table.
+    """
+    header = re.compile(r"^\s*\[\s*([A-Za-z0-9_.\-]+)\s*\]")
+    names = set(overrides)
+    out, skipping = [], False
+    for line in text.splitlines():
+        m = header.match(line)
+        if m:
+            skipping = m.group(1).split(".")[0] in names
+        if not skipping:
+            out.append(line)
+    out.append("")
+    out.append("# --- replaced by the [scenario] of the make-drop sensor file ---")
+    for name, table in overrides.items():
+        out.append(f"[{name}]")
+        for k, v in table.items():
+            if isinstance(v, dict):
+                raise ConfigError(
+                    f"{path}: [scenario.{name}.{k}]: nested tables are not supported"
+                )
+            out.append(f"{k} = {_toml_value(v)}")
+        out.append("")
+    new_text = "\n".join(out)
+    new = tomllib.loads(new_text)
+    old = tomllib.loads(text)
+    for k in set(old) | set(new):
+        want = overrides[k] if k in overrides else old.get(k)
+        if new.get(k) != want:
+            raise ConfigError(
+                f"{path}: could not replace table [{k}] by the scenario's (the file's "
+                f"layout is unusual); edit the system file instead"
+            )
+    return new_text
 
 
 _SCENARIOS = {
@@ -156,13 +147,33 @@ def make_drop_command(args: argparse.Namespace) -> int:
 
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    doc = load_toml(args.system)
-    system = load_system(doc)
     sensors = load_sensors(args.sensors)
+    with open(args.system, encoding="utf-8") as f:
+        system_text = f.read()
+    t1_override = None
     if sensors.scenario is not None:
-        y0, t0, t1, controls = _rigid_scenario(system, sensors.scenario)
-    else:
-        y0, t0, t1, controls = scenario_from_doc(system, doc)
+        sc = sensors.scenario
+        t1_override = sc.get_float("t1", None, positive=True)
+        overrides = {}
+        for key in sc.keys():
+            if key == "t1":
+                continue
+            if not isinstance(sc.data[key], dict):
+                raise sc.error(
+                    f"[scenario] holds t1 and tables that replace the system file's "
+                    f"tables (e.g. [scenario.initial], [scenario.controls]); got "
+                    f"{key} = {sc.data[key]!r}",
+                    key,
+                )
+            sc.get_any(key)
+            overrides[key] = sc.data[key]
+        sc.finish()
+        system_text = _with_overrides(system_text, args.system, overrides)
+    doc = loads_toml(system_text, args.system)
+    system = load_system(doc)
+    y0, t0, t1, controls = scenario_from_doc(system, doc)
+    if t1_override is not None:
+        t1 = t1_override
     if args.t1 is not None:
         t1 = float(args.t1)
     if t1 is None or not math.isfinite(t1) or not t1 > t0:
@@ -176,8 +187,6 @@ def make_drop_command(args: argparse.Namespace) -> int:
         for f in ("log.csv", "map.toml", "truth.json", "system.toml", "README.md")
     ]
     check_not_input(outs, inputs)
-    with open(args.system, encoding="utf-8") as f:
-        system_text = f.read()
     command = _command_line(args)
     log, truth = make_virtual_log(
         system,

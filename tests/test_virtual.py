@@ -44,6 +44,14 @@ quantum = 0.25
 units = "m"
 gap_rate = 2.0
 gap_length = 0.3
+gap_group = "logger"
+
+[sensors.quant2]                # same logger: outages at the same times
+kind = "output:altitude"
+rate = 10.0
+sigma = 0.01
+units = "m"
+gap_group = "logger"
 """
 
 
@@ -51,7 +59,7 @@ gap_length = 0.3
 def virtual(tmp_path_factory):
     out = tmp_path_factory.mktemp("virtual")
     suite = parse_sensors(loads_toml(SENSORS, "sensors.toml"))
-    keep = ("gnss_pos", "gyro", "baro", "quant")  # fewer compiles
+    keep = ("gnss_pos", "gyro", "baro", "quant", "quant2")  # fewer compiles
     suite = dataclasses.replace(
         suite, sensors=tuple(s for s in suite.sensors if s.name in keep)
     )
@@ -64,7 +72,7 @@ def virtual(tmp_path_factory):
 def test_sensor_suite_presets_and_override():
     suite = parse_sensors(loads_toml(SENSORS, "sensors.toml"))
     names = [s.name for s in suite.sensors]
-    assert names == ["gnss_pos", "gnss_vel", "gyro", "accel", "baro", "quant"]
+    assert names == ["gnss_pos", "gnss_vel", "gyro", "accel", "baro", "quant", "quant2"]
     assert suite.sensors[2].rate == 200.0 and suite.sensors[2].bias_sigma == (0.0,) * 3
     default = load_sensors(None)
     assert [s.name for s in default.sensors] == [
@@ -172,6 +180,11 @@ def test_gauss_markov_correlation_and_quantisation_and_gaps(virtual, clean):
     n_kept = log["quant"].t.shape[0]
     assert n_kept < n_expected - 10
     assert truth["sensors"]["quant"]["n_gap_samples"] == n_expected - n_kept
+    # the 10 Hz member of the group misses exactly the stamps inside the same outages
+    t10 = np.round(0.1 * np.arange(61), 6)
+    t20_kept = set(np.round(log["quant"].t, 6))
+    t10_kept = set(np.round(log["quant2"].t, 6))
+    assert t10_kept == {t for t in t10 if t in t20_kept}
 
 
 class FallingBody(AbstractSystem):
@@ -273,3 +286,45 @@ def test_bundled_records_regenerate_bit_exactly(name, repo_root, tmp_path, monke
             want.pop("description")
             got.pop("description")
         assert got == want, f
+
+
+def test_scenario_tables_replace_the_system_files():
+    from kitejax._virtual_cli import _with_overrides
+
+    text = (
+        '# header\n[system]\nkind = "x"\n\n[initial]   # old\na = 1.0\n'
+        '[controls]\nkind = "none"\n[controls.extra]\nb = 2\n[simulate]\nt1 = 5.0\n'
+    )
+    new = _with_overrides(
+        text, "f.toml", {"controls": {"kind": "schedule", "ts": [0.0, 1]}}
+    )
+    import tomllib
+
+    d = tomllib.loads(new)
+    assert d["controls"] == {"kind": "schedule", "ts": [0.0, 1]}
+    assert d["initial"] == {"a": 1.0} and d["simulate"] == {"t1": 5.0}
+    assert "extra" not in d["controls"]
+
+
+def test_bundled_canopy_drop(repo_root):
+    folder = repo_root / "data/virtual/canopy_drop_60s"
+    readme = (folder / "README.md").read_text()
+    assert (
+        "kitejax make-drop data/systems/canopy_payload.toml --out "
+        "data/virtual/canopy_drop_60s --seed 1 --sensors "
+        "data/virtual/sources/canopy_drop_60s.toml"
+    ) in readme
+    log = load_log(folder)
+    assert log.names() == ("gnss_pos", "gnss_vel", "gyro", "accel", "baro")
+    assert log.span()[1] == pytest.approx(60.1)
+    truth = json.loads((folder / "truth.json").read_text())
+    assert not truth["impacted"] and truth["t_end"] == 60.0
+    assert "lambda_26" in truth["parameters"] and "C_x[a1]" in truth["parameters"]
+    # the written system file carries the simulated scenario (the fit reads it)
+    from kitejax._canopy_io import load_case
+    from kitejax._toml import load_toml
+
+    case = load_case(load_toml(folder / "system.toml"))
+    np.testing.assert_allclose(np.asarray(case.y0), truth["y0"], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(case.controls(41.0), [0.0, 0.05])
+    assert sum(f.stat().st_size for f in folder.iterdir()) < 1.5e6
