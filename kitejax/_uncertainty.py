@@ -133,7 +133,7 @@ def analyse(
     *,
     max_lag: int | None = None,
     rank_tol: float = 1e-6,
-    weak_tol: float = 1e-3,
+    weak_tol: float = 1e-4,
     corr_flag: float = 0.9,
 ) -> Uncertainty:
     """Uncertainty of a [`FitResult`][kitejax.FitResult].
@@ -210,7 +210,12 @@ def analyse(
             f"parameter {zc!r} has no influence on the fitted channels (zero "
             f"sensitivity): it cannot be identified from these data"
         )
-    for i in np.flatnonzero(sv < weak_tol * sv[0]):
+    weak = np.flatnonzero(sv < weak_tol * sv[0])
+    # Every null direction, and at most the three weakest poorly identifiable ones.
+    weak = [i for i in weak if sv[i] < rank_tol * sv[0]] + [
+        i for i in weak[::-1] if sv[i] >= rank_tol * sv[0]
+    ][:3]
+    for i in weak:
         # Right singular vectors of the column-scaled Jacobian: directions in
         # (parameter / its sensitivity) space along which the cost hardly changes.
         v = Vt[i]

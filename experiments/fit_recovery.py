@@ -1,0 +1,272 @@
+"""Acceptance of the output-error fit on the bundled virtual 60 s canopy drop.
+
+1. Recovery: ~20 free parameters (aerodynamic weights, several lambda_ij, initial
+   state, IMU biases) started +-30 % off the truth: every estimate within 3 standard
+   errors of the truth; the worst z-score is printed.
+2. Speed: wall time including compilation, iterations, model evaluations; the same fit
+   with finite-difference Jacobians (time and result) for the ratio.
+3. Calibration (`--calibration N`, default 50): N noise realisations regenerated with
+   `kitejax make-drop` (same scenario and sensors, seeds 1000..), each fitted from the
+   truth; the empirical scatter of every estimate against its mean standard error
+   (plain and coloured-corrected).
+
+Run: .venv/bin/python experiments/fit_recovery.py [--calibration N] [--skip-fd]
+Writes experiments/out/fit_recovery/ (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shlex
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from kitejax._atomic import atomic_write_text  # noqa: E402
+from kitejax._channel_map import load_log  # noqa: E402
+from kitejax._identify import FitRecord, fit  # noqa: E402
+from kitejax._report import format_table, write_report  # noqa: E402
+from kitejax._system_file import load_system  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(ROOT, "data", "virtual", "canopy_drop_60s")
+OUT = os.path.join(ROOT, "experiments", "out", "fit_recovery")
+if "--out" in sys.argv:  # a separate folder for a parallel run (e.g. the FD comparison)
+    OUT = sys.argv[sys.argv.index("--out") + 1]
+
+
+def choose_free(system, truth: dict) -> list[str]:
+    """Aero weights (all), the apparent masses that are nonzero in the truth (up to 6),
+    the initial velocity and rates, and the IMU biases the truth drew."""
+    refs = system.parameter_refs()
+    params = truth["parameters"]
+    aero = [
+        n for n in refs if re.match(r"^[Cm]_[xyzTNm]\[", n) and abs(params.get(n, 0)) > 0
+    ]
+    lam = [n for n in refs if n.startswith("lambda_") and abs(params.get(n, 0)) > 1e-9]
+    # Prefer the diagonal entries and the couplings a swing excites.
+    order = [
+        "lambda_11",
+        "lambda_22",
+        "lambda_33",
+        "lambda_26",
+        "lambda_35",
+        "lambda_55",
+        "lambda_66",
+        "lambda_44",
+    ]
+    lam = [n for n in order if n in lam][:5]
+    y0 = ["y0.u", "y0.v", "y0.w", "y0.p", "y0.q", "y0.r"]
+    biases = [
+        n
+        for n, v in truth.get("measurement_parameters", {}).items()
+        if ".bias[" in n
+        and abs(v) > 0
+        and (n.startswith("gyro") or n.startswith("imu") or "accel" in n or "rate" in n)
+    ]
+    return aero + lam + y0 + biases
+
+
+def perturbed_start(system, free, truth, y0_true, rng):
+    sys_names = [n for n in free if n in system.parameter_refs()]
+    true_vals = np.array([truth["parameters"][n] for n in sys_names])
+    signs = rng.choice([-1.0, 1.0], size=len(sys_names))
+    start = system.with_parameters(sys_names, true_vals * (1 + 0.3 * signs))
+    y0 = np.array(y0_true, float)
+    y0[7:13] = y0[7:13] * (1 + 0.3 * rng.choice([-1.0, 1.0], size=6))
+    return start, y0
+
+
+def truth_values(names, truth, y0_true, system):
+    aliases = {n.split()[0]: i for i, n in enumerate(system.state_names())}
+    out = []
+    for n in names:
+        if n in truth["parameters"]:
+            out.append(truth["parameters"][n])
+        elif n.startswith("y0."):
+            out.append(y0_true[aliases[n[3:]]])
+        elif n in truth.get("measurement_parameters", {}):
+            out.append(truth["measurement_parameters"][n])
+        else:
+            out.append(np.nan)
+    return np.array(out, float)
+
+
+def regenerate(seed: int, folder: str) -> str:
+    """Re-run the bundled folder's make-drop command with another seed into `folder`."""
+    from kitejax._cli import main as cli
+
+    readme = open(os.path.join(DATA, "README.md")).read()
+    m = re.search(r"kitejax make-drop [^\n`]+", readme)
+    argv = shlex.split(m.group(0))[1:]
+    i = argv.index("--out")
+    argv[i + 1] = folder
+    j = argv.index("--seed")
+    argv[j + 1] = str(seed)
+    if cli(argv) != 0:
+        raise RuntimeError(f"make-drop failed for seed {seed}")
+    return folder
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--calibration", type=int, default=50)
+    ap.add_argument("--skip-fd", action="store_true")
+    ap.add_argument("--out", default=OUT)
+    args = ap.parse_args()
+    if not os.path.isdir(DATA):
+        print(f"bundled virtual drop {DATA} not found", file=sys.stderr)
+        return 1
+    os.makedirs(OUT, exist_ok=True)
+    print(f"writing to {OUT}")
+    with open(os.path.join(DATA, "truth.json")) as f:
+        truth = json.load(f)
+    system_true = load_system(os.path.join(DATA, "system.toml"))
+    log = load_log(DATA)
+    y0_true = np.array(truth["y0"])
+    free = choose_free(system_true, truth)
+    print(f"{len(free)} free parameters: {free}")
+    rng = np.random.default_rng(7)
+    start, y0_start = perturbed_start(system_true, free, truth, y0_true, rng)
+    controls = None
+    from kitejax._identify_cli import _controls_from_log
+
+    controls = _controls_from_log(log)
+    rec = FitRecord(log, y0_start, t0=truth["t0"], controls=controls)
+
+    t0 = time.perf_counter()
+    res = fit(start, rec, free, progress=True)
+    wall = time.perf_counter() - t0
+    write_report(res, os.path.join(OUT, "fit"), inputs={"log": DATA})
+    print(format_table(res))
+    u = res.uncertainty
+    m = res.n_physical
+    tv = truth_values(res.names[:m], truth, y0_true, system_true)
+    z_plain = (res.values[:m] - tv) / u.std
+    z_col = (res.values[:m] - tv) / u.std_coloured
+    print(
+        "\nparameter             truth        estimate     std(col)    z(col)  z(plain)"
+    )
+    for i in range(m):
+        print(
+            f"{res.names[i]:<18} {tv[i]:>12.5g} {res.values[i]:>12.5g} "
+            f"{u.std_coloured[i]:>11.3g} {z_col[i]:>8.2f} {z_plain[i]:>8.2f}"
+        )
+    worst = int(np.nanargmax(np.abs(z_col)))
+    summary = dict(
+        free=free,
+        n_free=len(free),
+        status=res.status,
+        wall_time_s=wall,
+        iterations=res.n_iterations,
+        model_evaluations=res.n_evaluations,
+        worst_z_coloured=float(z_col[worst]),
+        worst_z_plain=float(np.nanmax(np.abs(z_plain))),
+        worst_parameter=res.names[worst],
+        all_within_3_std=bool(np.all(np.abs(z_col) < 3)),
+        z_coloured=dict(zip(res.names[:m], map(float, z_col), strict=True)),
+        condition_number=float(u.condition_number),
+        warnings=u.warnings,
+    )
+    print(
+        f"\nfit: {wall:.1f} s wall (incl. compile), {res.n_iterations} iterations, "
+        f"{res.n_evaluations} model evaluations; worst |z| = {abs(z_col[worst]):.2f} "
+        f"({res.names[worst]})"
+    )
+
+    if not args.skip_fd:
+        t0 = time.perf_counter()
+        res_fd = fit(start, rec, free, jac="fd", progress=True, uncertainty=False)
+        wall_fd = time.perf_counter() - t0
+        diff = np.abs(res_fd.values[:m] - res.values[:m]) / u.std_coloured
+        summary.update(
+            fd_wall_time_s=wall_fd,
+            fd_iterations=res_fd.n_iterations,
+            fd_status=res_fd.status,
+            fd_time_ratio=wall_fd / wall,
+            fd_max_difference_in_std=float(np.max(diff)),
+        )
+        print(
+            f"finite-difference Jacobians: {wall_fd:.1f} s ({wall_fd / wall:.2f}x), "
+            f"{res_fd.n_iterations} iterations, status {res_fd.status}, largest "
+            f"difference from the exact-Jacobian fit {np.max(diff):.3f} std"
+        )
+
+    if args.calibration > 0:
+        est, std_p, std_c, walls = [], [], [], []
+        sys_names = [n for n in free if n in system_true.parameter_refs()]
+        for s in range(args.calibration):
+            folder = os.path.join(OUT, "realisations", f"seed{1000 + s}")
+            regenerate(1000 + s, folder)
+            lg = load_log(folder)
+            tr = json.load(open(os.path.join(folder, "truth.json")))
+            r0 = FitRecord(
+                lg, np.array(tr["y0"]), t0=tr["t0"], controls=_controls_from_log(lg)
+            )
+            st = system_true.with_parameters(
+                sys_names, np.array([tr["parameters"][n] for n in sys_names])
+            )
+            t1 = time.perf_counter()
+            rs = fit(st, r0, free, progress=None)
+            walls.append(time.perf_counter() - t1)
+            tvs = truth_values(rs.names[:m], tr, np.array(tr["y0"]), system_true)
+            est.append(rs.values[:m] - tvs)
+            std_p.append(rs.uncertainty.std)
+            std_c.append(rs.uncertainty.std_coloured)
+            print(
+                f"realisation {s}: {rs.status}, {rs.n_iterations} it, {walls[-1]:.1f} s",
+                flush=True,
+            )
+            np.savez(
+                os.path.join(OUT, "calibration_partial.npz"),
+                est=np.array(est),
+                std_p=np.array(std_p),
+                std_c=np.array(std_c),
+                names=np.array(res.names[:m]),
+            )
+        est, std_p, std_c = np.array(est), np.array(std_p), np.array(std_c)
+        scatter = est.std(axis=0, ddof=1)
+        ratio_c = scatter / std_c.mean(axis=0)
+        ratio_p = scatter / std_p.mean(axis=0)
+        print("\ncalibration: empirical scatter / mean standard error")
+        print("parameter            scatter     mean std(col)  ratio(col)  ratio(plain)")
+        for i in range(m):
+            print(
+                f"{res.names[i]:<18} {scatter[i]:>11.4g} {std_c.mean(axis=0)[i]:>13.4g} "
+                f"{ratio_c[i]:>10.3f} {ratio_p[i]:>12.3f}"
+            )
+        summary.update(
+            calibration_n=int(args.calibration),
+            calibration_ratio_coloured=dict(
+                zip(res.names[:m], map(float, ratio_c), strict=True)
+            ),
+            calibration_ratio_plain=dict(
+                zip(res.names[:m], map(float, ratio_p), strict=True)
+            ),
+            calibration_within_30pct=bool(np.all(np.abs(ratio_c - 1) < 0.3)),
+            calibration_mean_fit_s=float(np.mean(walls)),
+            calibration_mean_bias_in_std=dict(
+                zip(res.names[:m], map(float, est.mean(axis=0) / scatter), strict=True)
+            ),
+        )
+    atomic_write_text(
+        os.path.join(OUT, "summary.json"), json.dumps(summary, indent=1) + "\n"
+    )
+    print(
+        json.dumps(
+            {k: v for k, v in summary.items() if not isinstance(v, dict)}, indent=1
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
