@@ -99,6 +99,35 @@ from ._wind import (
     wind_vector,
 )
 
+# bodies, systems, trim
+# isort: split
+from ._bodies import (
+    LAMBDA_NAMES,
+    ApparentMass,
+    MassProperties,
+    kirchhoff_accelerations,
+    rigid_mass_matrix,
+)
+from ._canopy import CanopyPayload, canopy_initial_state
+from ._ensemble import batch_parameters, simulate_ensemble
+from ._linearise import Equilibrium as SystemEquilibrium
+from ._linearise import (
+    Linearisation,
+    Mode,
+    StateLayout,
+    mode_table,
+    modes,
+    state_layout,
+    trim,
+)
+from ._linearise import linearise as linearise_system
+from ._payload import (
+    compose_mass_properties,
+    point_mass,
+    point_mass_inertia,
+    rigid_payload,
+)
+
 # --- identification ---
 # data and measurement
 # isort: split
