@@ -266,15 +266,20 @@ def _readme_command(folder):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["planar_seed001", "canopy_drop_60s"])
-def test_bundled_records_regenerate_bit_exactly(name, repo_root, tmp_path, monkeypatch):
+def test_bundled_records_regenerate_bit_exactly(name, repo_root, tmp_path):
     """Each bundled record's README command, run again, writes identical files."""
     folder = repo_root / "data/virtual" / name
     argv = _readme_command(folder)
     assert argv[:2] == ["kitejax", "make-drop"]
     i = argv.index("--out")
     argv[i + 1] = str(tmp_path / name)
-    monkeypatch.chdir(repo_root)
-    assert main(argv[1:]) == 0
+    # run it as the documented command runs: a fresh `kitejax` process (the package's
+    # import-time constants then match the record's; see test_bundled_canopy_drop)
+    import subprocess
+    import sys
+
+    code = "import sys; from kitejax._cli import main; sys.exit(main(sys.argv[1:]))"
+    subprocess.run([sys.executable, "-c", code, *argv[1:]], cwd=repo_root, check=True)
     for f in ("log.csv", "map.toml", "system.toml", "truth.json"):
         want = (folder / f).read_bytes()
         got = (tmp_path / name / f).read_bytes()
