@@ -163,11 +163,11 @@ def _out(system, t, y, controls, key: str) -> Array:
     return jnp.asarray(system.outputs(t, y, controls)[key])
 
 
-def _lever(system, t, y, controls, prefix: str, r):
-    """(outputs dict, R body->NED, omega, omega_dot) for lever-arm sensors."""
+def _lever(system, t, y, controls, prefix: str):
+    """(outputs dict, R body->NED) for lever-arm sensors."""
     out = system.outputs(t, y, controls)
     q = quat_normalise(jnp.asarray(out[prefix + "quat"]))
-    return out, quat_to_dcm(q), q
+    return out, quat_to_dcm(q)
 
 
 # Each final class below declares the calibration fields itself (equinox: fields and
@@ -187,7 +187,7 @@ class GnssPosition(_CalibratedMeasurement):
     fit_dt: bool = eqx.field(static=True, default=False, kw_only=True)
 
     def ideal(self, system, t, y, controls):
-        out, R, _ = _lever(system, t, y, controls, self.prefix, self.r)
+        out, R = _lever(system, t, y, controls, self.prefix)
         return jnp.asarray(out[self.prefix + "position_ned"]) + R @ self.r
 
     def residual_kind(self):
@@ -207,7 +207,7 @@ class GnssVelocity(_CalibratedMeasurement):
     fit_dt: bool = eqx.field(static=True, default=False, kw_only=True)
 
     def ideal(self, system, t, y, controls):
-        out, R, _ = _lever(system, t, y, controls, self.prefix, self.r)
+        out, R = _lever(system, t, y, controls, self.prefix)
         w = jnp.asarray(out[self.prefix + "omega_body"])
         return jnp.asarray(out[self.prefix + "velocity_ned"]) + R @ jnp.cross(w, self.r)
 
@@ -238,7 +238,7 @@ class AccelerationNED(_CalibratedMeasurement):
     fit_dt: bool = eqx.field(static=True, default=False, kw_only=True)
 
     def ideal(self, system, t, y, controls):
-        out, R, _ = _lever(system, t, y, controls, self.prefix, self.r)
+        out, R = _lever(system, t, y, controls, self.prefix)
         return R @ _point_accel_body(out, self.prefix, self.r, "accel_body")
 
     def residual_kind(self):
@@ -300,7 +300,7 @@ class BaroAltitude(_CalibratedMeasurement):
     fit_dt: bool = eqx.field(static=True, default=False, kw_only=True)
 
     def ideal(self, system, t, y, controls):
-        out, R, _ = _lever(system, t, y, controls, self.prefix, self.r)
+        out, R = _lever(system, t, y, controls, self.prefix)
         h = jnp.reshape(jnp.asarray(out[self.prefix + "altitude"]), ())
         return jnp.reshape(h - (R @ self.r)[2], (1,))
 
@@ -323,7 +323,7 @@ class StaticPressure(_CalibratedMeasurement):
     fit_dt: bool = eqx.field(static=True, default=False, kw_only=True)
 
     def ideal(self, system, t, y, controls):
-        out, R, _ = _lever(system, t, y, controls, self.prefix, self.r)
+        out, R = _lever(system, t, y, controls, self.prefix)
         h = jnp.reshape(jnp.asarray(out[self.prefix + "altitude"]), ())
         return jnp.reshape(self.atmosphere.pressure(h - (R @ self.r)[2]), (1,))
 
