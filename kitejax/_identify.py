@@ -829,6 +829,7 @@ def fit(
     solver=None,
     continuity_weight: float = 1e3,
     stop_at_ground: bool = False,
+    horizons: Sequence[float] | None = None,
     learning_rate: float = 1e-2,
     fd_step: float = 1e-6,
     uncertainty: bool = True,
@@ -863,6 +864,10 @@ def fit(
     - `stop_at_ground`: end the simulations at the system's termination height. Off by
       default: fitted records end above the ground, and the ground-impact event
       (a root find inside every step) roughly doubles the compile time.
+    - `horizons`: growing-horizon continuation (single shooting): before the full
+      record, fit the data up to each of these times (s) in turn, each from the
+      previous estimate (the windowed problems share one compilation). For unstable
+      systems whose simulation from a poor start diverges late in the record.
     - `uncertainty`: run `kitejax._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
       result with a non-converged status.
@@ -1031,11 +1036,17 @@ def fit(
         return tuple(tuple(jnp.asarray(1.0 / s) for s in sk) for sk in sig)
 
     lsq = _LSQFn(problem, fd_step=fd_step if jac == "fd" else None)
+    horizons = sorted(float(h) for h in (horizons or ()))
+    t_last = max(sp[1] for sp in spans)
+    horizons = [h for h in horizons if h < t_last]
+    lsq_start = lsq
+    if horizons:
+        lsq_start = _LSQFn(_windowed(problem, horizons[0]), fd_step=lsq.fd_step)
     ones = [
         [np.ones(r.log[c].dim) for c in nm]
         for r, nm in zip(records, chan_names, strict=True)
     ]
-    preds0 = _evaluate_jit(lsq, theta0, weights_of(ones))[0]
+    preds0 = _evaluate_jit(lsq_start, theta0, weights_of(ones))[0]
     for k, (_, _, ok) in enumerate(preds0):
         if not bool(np.all(np.asarray(ok))):
             raise ValueError(
@@ -1043,12 +1054,21 @@ def fit(
                 f"impact before t1={spans[k][1]:.6g} s or too many steps); check y0, "
                 f"the span and the start parameters"
             )
+    h0 = horizons[0] if horizons else math.inf
     sigmas = [
-        _initial_sigma(r, nm, [np.asarray(raw) for _, raw in preds0[k][0]], None)
+        _initial_sigma(
+            r,
+            nm,
+            [
+                np.where((r.log[c].model_times <= h0)[:, None], np.asarray(raw), np.nan)
+                for c, (_, raw) in zip(nm, preds0[k][0], strict=True)
+            ],
+            None,
+        )
         for k, (r, nm) in enumerate(zip(records, chan_names, strict=True))
     ]
 
-    r0 = np.asarray(_residual_jit(lsq, theta0, weights_of(sigmas)))
+    r0 = np.asarray(_residual_jit(lsq_start, theta0, weights_of(sigmas)))
     if not np.all(np.isfinite(r0)):
         bad = _nonfinite_channels(problem, r0, records, chan_names)
         raise ValueError(
@@ -1064,7 +1084,35 @@ def fit(
     it_total = 0
     tol_state = dict(cost_rtol=cost_rtol, step_tol=step_tol, grad_tol=grad_tol)
     grad_cos = float("nan")
+    # Growing-horizon continuation: fit the record up to each horizon in turn, each
+    # from the previous estimate, before the full record (for unstable systems whose
+    # simulation from a poor start diverges late in the record).
+    for h in horizons if method != "adam" else ():
+        say(f"horizon {h:g} s")
+        lsq_h = _LSQFn(_windowed(problem, h), fd_step=lsq.fd_step)
+        theta_h, st, msg, its, nev, _ = _run_optimistix(
+            method,
+            lsq_h,
+            theta,
+            weights_of(sigmas),
+            max_steps,
+            tol_state,
+            divergence_factor,
+            max_rejections,
+            history,
+            -1,
+            say,
+        )
+        it_total += its
+        n_eval += nev
+        history.append(dict(outer=-1, event="horizon", horizon=h, status=st))
+        if st == "diverged":
+            status, message = st, f"at horizon {h:g} s: {msg}"
+            break
+        theta = theta_h
     for outer in range(max(1, outer_iterations if reestimate_noise else 1)):
+        if status == "diverged":
+            break
         w = weights_of(sigmas)
         r_here = np.asarray(_residual_jit(lsq, theta, w))
         n_eval += 1
@@ -1209,6 +1257,27 @@ def fit(
     if throw and status != "converged":
         raise FitError(f"fit did not converge: {status}: {message}", result)
     return result
+
+
+def _windowed(problem: _Problem, h: float) -> _Problem:
+    """The problem with every record cut at time `h`: simulation end `min(h, t1)`,
+    save times clipped to it and later samples given zero weight. All shapes are kept,
+    so the windowed problems share the full problem's compilation."""
+    datas = []
+    for d in problem.data:
+        if d.tb.shape[0] != 2:
+            raise ValueError("horizons: only single-shooting records (segments = 1)")
+        end = jnp.minimum(d.tb[-1], h)
+        d = eqx.tree_at(lambda dd: dd.tb, d, d.tb.at[-1].set(end))
+        d = eqx.tree_at(lambda dd: dd.tsave, d, jnp.minimum(d.tsave, end))
+        chans = tuple(
+            eqx.tree_at(
+                lambda c: c.mask, c, c.mask * (c.t <= h).astype(c.mask.dtype)[:, None]
+            )
+            for c in d.channels
+        )
+        datas.append(eqx.tree_at(lambda dd: dd.channels, d, chans))
+    return eqx.tree_at(lambda p: p.data, problem, tuple(datas))
 
 
 def _nonfinite_channels(problem, r, records, chan_names) -> str:

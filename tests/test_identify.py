@@ -289,3 +289,20 @@ def test_profile_likelihood_matches_crb_on_linear_model(base_fit):
     np.testing.assert_allclose(prof["delta_chi2"], [6.25, 1.0, 0.0, 1.0, 6.25], atol=2e-3)
     lo, hi = prof["interval95"]
     assert lo == pytest.approx(v - s) and hi == pytest.approx(v + s)
+
+
+def test_growing_horizon_continuation_reaches_the_same_optimum(base_fit):
+    # Fitting the first 1.5 s, then 3 s, then the whole record shares the compilation
+    # of the full problem (shapes unchanged) and ends at the same optimum.
+    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
+    res = fit(
+        start,
+        FitRecord(_log(0), Y0 * 0.7),
+        FREE,
+        reestimate_noise=False,
+        horizons=[1.5, 3.0],
+    )
+    assert res.converged, res.message
+    events = [h for h in res.history if h.get("event") == "horizon"]
+    assert [e["horizon"] for e in events] == [1.5, 3.0]
+    np.testing.assert_allclose(res.values, base_fit.values, rtol=1e-6, atol=1e-8)
