@@ -1046,6 +1046,15 @@ def fit(
         [np.ones(r.log[c].dim) for c in nm]
         for r, nm in zip(records, chan_names, strict=True)
     ]
+    n_samples = sum(
+        int(np.sum(r.log[c].valid))
+        for r, nm in zip(records, chan_names, strict=True)
+        for c in nm
+    )
+    say(
+        f"{len(unknowns_t)} unknowns, {n_samples} samples; compiling the simulation and "
+        f"its Jacobian (first call only) ..."
+    )
     preds0 = _evaluate_jit(lsq_start, theta0, weights_of(ones))[0]
     for k, (_, _, ok) in enumerate(preds0):
         if not bool(np.all(np.asarray(ok))):
