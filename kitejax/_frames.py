@@ -25,6 +25,7 @@ Every function handles one example (use `jax.vmap` for batches) and is different
 """
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._custom_types import Array, ArrayLike, Float, Mat3, Quat, Scalar, Vec3
 
@@ -49,10 +50,14 @@ __all__ = [
     "skew",
 ]
 
+# Module-level constants are numpy float64, not jnp arrays: a jnp constant made at
+# import time takes the precision in force *then* (float32 if the caller switches on
+# x64 after importing kitejax, as the CLI does), and would carry float32 rounding into
+# every float64 computation afterwards.
 # Body components -> components in the seed's auxiliary frame A = (-z, y, x).
-_P_BODY_TO_AUX = jnp.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+_P_BODY_TO_AUX = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
 # The same rotation as a quaternion: -90 deg about body y.
-_Q_BODY_TO_AUX = jnp.array([jnp.sqrt(0.5), 0.0, -jnp.sqrt(0.5), 0.0])
+_Q_BODY_TO_AUX = np.array([np.sqrt(0.5), 0.0, -np.sqrt(0.5), 0.0])
 
 
 def skew(v: Float[ArrayLike, "3"]) -> Mat3:
