@@ -785,21 +785,36 @@ def _cosine(J, r) -> float:
     return float(np.max(c)) if c.size else 0.0
 
 
-def _initial_sigma(rec, names, preds_k, chans):
-    """Start noise levels: record override, channel sigma, else RMS of the start
-    residuals (floored)."""
+def _rms(r: np.ndarray) -> np.ndarray:
+    """RMS over the finite entries of each column (NaN where a column has none)."""
+    ok = np.isfinite(r)
+    n = ok.sum(axis=0)
+    ss = np.where(ok, r, 0.0) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(ss.sum(axis=0) / n)
+
+
+def _initial_sigma(rec, names, preds_k, reestimate: bool):
+    """Start noise levels: record override, else channel sigma, else RMS of the start
+    residuals. When the noise is re-estimated anyway, the start level is at least the
+    RMS of the start residuals: far from the optimum this keeps `J^T R^-1 J` of the
+    size of the number of samples, so that Levenberg-Marquardt's (identity) damping
+    acts from the first step instead of after many rejected ones."""
     out = []
     given = dict(rec.sigma or {})
     for nm, pred in zip(names, preds_k, strict=True):
         ch = rec.log[nm]
+        r = np.where(ch.valid, np.asarray(pred), np.nan)
+        rms = _rms(r)
+        rms = np.where(np.isfinite(rms) & (rms > 0), rms, 0.0)
         if nm in given:
             s = np.broadcast_to(np.asarray(given[nm], float), (ch.dim,)).copy()
         elif ch.sigma is not None:
             s = np.array(ch.sigma, float)
+            if reestimate:
+                s = np.maximum(s, rms)
         else:
-            r = np.where(ch.valid, np.asarray(pred), np.nan)
-            s = np.sqrt(np.nanmean(r**2, axis=0))
-            s = np.where(np.isfinite(s) & (s > 0), s, 1.0)
+            s = np.where(rms > 0, rms, 1.0)
         if not np.all(np.isfinite(s) & (s > 0)):
             raise ValueError(
                 f"channel {nm!r}: noise sigma must be finite and > 0, got {s}"
@@ -822,7 +837,7 @@ def fit(
     step_tol: float = 1e-6,
     grad_tol: float = 1e-4,
     divergence_factor: float = 1e4,
-    max_rejections: int = 12,
+    max_rejections: int = 25,
     rtol: float = 1e-7,
     atol: float = 1e-9,
     max_sim_steps: int = 50_000,
@@ -1072,7 +1087,7 @@ def fit(
                 np.where((r.log[c].model_times <= h0)[:, None], np.asarray(raw), np.nan)
                 for c, (_, raw) in zip(nm, preds0[k][0], strict=True)
             ],
-            None,
+            reestimate_noise,
         )
         for k, (r, nm) in enumerate(zip(records, chan_names, strict=True))
     ]
@@ -1176,7 +1191,7 @@ def fit(
             sk = []
             for j, c in enumerate(nm):
                 res = np.where(r.log[c].valid, np.asarray(preds[k][0][j][1]), np.nan)
-                s = np.sqrt(np.nanmean(res**2, axis=0))
+                s = _rms(res)
                 s = np.where(np.isfinite(s) & (s > 0), s, sigmas[k][j])
                 change = max(change, float(np.max(np.abs(s / sigmas[k][j] - 1.0))))
                 sk.append(s)
