@@ -100,6 +100,13 @@ def truth_values(names, truth, y0_true, system):
     return np.array(out, float)
 
 
+def known_controls(system, folder: str):
+    from kitejax._toml import load_toml
+    from kitejax._virtual_cli import scenario_from_doc
+
+    return scenario_from_doc(system, load_toml(os.path.join(folder, "system.toml")))[3]
+
+
 def regenerate(seed: int, folder: str) -> str:
     """Re-run the bundled folder's make-drop command with another seed into `folder`."""
     from kitejax._cli import main as cli
@@ -121,6 +128,18 @@ def main() -> int:
     ap.add_argument("--calibration", type=int, default=50)
     ap.add_argument("--skip-fd", action="store_true")
     ap.add_argument("--out", default=OUT)
+    ap.add_argument(
+        "--start-at-truth",
+        action="store_true",
+        help="main fit from the truth (e.g. for a calibration-only run)",
+    )
+    ap.add_argument(
+        "--horizons",
+        type=float,
+        nargs="*",
+        default=[10.0, 20.0, 30.0, 45.0],
+        help="growing-horizon continuation of the main fit (s)",
+    )
     args = ap.parse_args()
     if not os.path.isdir(DATA):
         print(f"bundled virtual drop {DATA} not found", file=sys.stderr)
@@ -134,16 +153,25 @@ def main() -> int:
     y0_true = np.array(truth["y0"])
     free = choose_free(system_true, truth)
     print(f"{len(free)} free parameters: {free}")
-    rng = np.random.default_rng(7)
+    # Random +-30 % signs. Single shooting needs a start whose simulation survives the
+    # 60 s: this canopy is spirally unstable, and for some sign patterns (e.g. seeds 1,
+    # 3, 7 of this generator) the start trajectory diverges into a spiral dive that no
+    # solver step budget integrates; seed 2 is the first that starts.
+    rng = np.random.default_rng(2)
     start, y0_start = perturbed_start(system_true, free, truth, y0_true, rng)
-    controls = None
-    from kitejax._identify_cli import _controls_from_log
-
-    controls = _controls_from_log(log)
+    if args.start_at_truth:
+        start, y0_start = system_true, y0_true
+    # The known control inputs (brake step, steering doublet) are the scenario's, in
+    # the folder's system.toml (the log has no control channel).
+    controls = known_controls(system_true, DATA)
     rec = FitRecord(log, y0_start, t0=truth["t0"], controls=controls)
 
     t0 = time.perf_counter()
-    res = fit(start, rec, free, progress=True)
+    # From +-30 % the 60 s start trajectory is far from the data (this canopy is
+    # unstable): fit 10, 20, 30, 45 s of the record first (growing horizon).
+    res = fit(
+        start, rec, free, progress=True, max_sim_steps=10_000, horizons=args.horizons
+    )
     wall = time.perf_counter() - t0
     write_report(res, os.path.join(OUT, "fit"), inputs={"log": DATA})
     print(format_table(res))
@@ -184,7 +212,15 @@ def main() -> int:
 
     if not args.skip_fd:
         t0 = time.perf_counter()
-        res_fd = fit(start, rec, free, jac="fd", progress=True, uncertainty=False)
+        res_fd = fit(
+            start,
+            rec,
+            free,
+            jac="fd",
+            progress=True,
+            uncertainty=False,
+            max_sim_steps=10_000,
+        )
         wall_fd = time.perf_counter() - t0
         diff = np.abs(res_fd.values[:m] - res.values[:m]) / u.std_coloured
         summary.update(
@@ -209,13 +245,16 @@ def main() -> int:
             lg = load_log(folder)
             tr = json.load(open(os.path.join(folder, "truth.json")))
             r0 = FitRecord(
-                lg, np.array(tr["y0"]), t0=tr["t0"], controls=_controls_from_log(lg)
+                lg,
+                np.array(tr["y0"]),
+                t0=tr["t0"],
+                controls=known_controls(system_true, folder),
             )
             st = system_true.with_parameters(
                 sys_names, np.array([tr["parameters"][n] for n in sys_names])
             )
             t1 = time.perf_counter()
-            rs = fit(st, r0, free, progress=None)
+            rs = fit(st, r0, free, progress=None, max_sim_steps=10_000)
             walls.append(time.perf_counter() - t1)
             tvs = truth_values(rs.names[:m], tr, np.array(tr["y0"]), system_true)
             est.append(rs.values[:m] - tvs)
