@@ -330,9 +330,6 @@ def test_bundled_canopy_drop(repo_root):
     from kitejax._toml import load_toml
 
     case = load_case(load_toml(folder / "system.toml"))
-    # (1e-7: the CLI imports kitejax before it enables float64, and kitejax._frames
-    # builds a module-level jnp constant (sqrt(0.5)) at import, so the CLI's seed-angle
-    # quaternions carry float32 rounding, ~1e-8)
-    np.testing.assert_allclose(np.asarray(case.y0), truth["y0"], rtol=1e-7, atol=1e-12)
-    np.testing.assert_allclose(case.controls(41.0), [0.0, 0.05])
+    np.testing.assert_allclose(np.asarray(case.y0), truth["y0"], rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(case.controls(41.0), [0.0, 0.1])
     assert sum(f.stat().st_size for f in folder.iterdir()) < 1.5e6
