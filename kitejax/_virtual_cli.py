@@ -169,7 +169,10 @@ def make_drop_command(args: argparse.Namespace) -> int:
             overrides[key] = sc.data[key]
         sc.finish()
         system_text = _with_overrides(system_text, args.system, overrides)
-    doc = loads_toml(system_text, args.system)
+        doc_name = f"{args.system} (with the [scenario] tables of {args.sensors})"
+    else:
+        doc_name = args.system
+    doc = loads_toml(system_text, doc_name)
     system = load_system(doc)
     y0, t0, t1, controls = scenario_from_doc(system, doc)
     if t1_override is not None:

@@ -333,3 +333,21 @@ def test_bundled_canopy_drop(repo_root):
     np.testing.assert_allclose(np.asarray(case.y0), truth["y0"], rtol=1e-14, atol=1e-14)
     np.testing.assert_allclose(case.controls(41.0), [0.0, 0.1])
     assert sum(f.stat().st_size for f in folder.iterdir()) < 1.5e6
+
+
+def test_scenario_errors(tmp_path, repo_root, capsys):
+    sensors = (repo_root / "data/virtual/sources/planar_sensors.toml").read_text()
+    bad = tmp_path / "s.toml"
+    bad.write_text(sensors + "\n[scenario]\nfoo = 1\n")
+    system = str(repo_root / "data/systems/seed001_dimensional.toml")
+    out = str(tmp_path / "o")
+    assert main(["make-drop", system, "--out", out, "--sensors", str(bad)]) == 2
+    assert "[scenario] holds t1 and tables" in capsys.readouterr().err
+    bad.write_text(sensors + "\n[scenario]\nt1 = -1.0\n")
+    assert main(["make-drop", system, "--out", out, "--sensors", str(bad)]) == 2
+    assert "'scenario.t1': must be > 0" in capsys.readouterr().err
+    bad.write_text(sensors + "\n[scenario.initial]\nalpha_dg = 5.0\n")
+    assert main(["make-drop", system, "--out", out, "--sensors", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "missing required key 'alpha_deg'" in err and "[scenario] tables of" in err
+    assert not (tmp_path / "o").exists()
