@@ -100,7 +100,7 @@ def _as_float_array(x: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SensorPlacement:
     """Where a sensor sits on the vehicle and how it is turned.
 
@@ -135,7 +135,7 @@ class SensorPlacement:
         return bool(np.all(self.position == 0) and np.all(self.orientation == np.eye(3)))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Channel:
     """One measured quantity of a flight log.
 
@@ -273,7 +273,7 @@ class Channel:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FlightLog:
     """A set of named channels from one record (one drop, one flight).
 
