@@ -337,3 +337,21 @@ def test_all_nan_channel_and_filter_keeping_nothing(files):
         r"log.csv:3: 14 fields, the header has 15",
         CSV.replace("100,main,", "100,", 1),
     )
+
+
+def test_readme_examples_parse(repo_root):
+    """The channel map and sensor file shown in the README are valid."""
+    import re
+
+    from kitejax._toml import loads_toml
+    from kitejax._virtual import parse_sensors
+
+    text = (repo_root / "README.md").read_text()
+    start = text.index("### Flight logs, channel maps and virtual drop tests")
+    blocks = re.findall(r"```toml\n(.*?)```", text[start:], re.S)
+    from kitejax._channel_map import channel_map_from_text
+
+    cmap = channel_map_from_text(blocks[0], "README.md")
+    assert [c.name for c in cmap.channels] == ["gps"]
+    suite = parse_sensors(loads_toml(blocks[1], "README.md"))
+    assert "baro" in [s.name for s in suite.sensors]
