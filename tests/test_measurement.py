@@ -114,6 +114,11 @@ def _model(kind, **kw):
 
 
 @eqx.filter_jit
+def _at(m, system, t, y):
+    return m(system, t, y, None)
+
+
+@eqx.filter_jit
 def _along(m, ts, ys):
     return jax.vmap(lambda t, y: m(SYSTEM, t, y, None))(ts, ys)
 
@@ -187,12 +192,12 @@ def test_rotating_body_gyro_and_attitude_closed_form():
     half = np.linalg.norm(w) * t / 2
     q_exact = np.asarray(quat_multiply(q0, np.r_[np.cos(half), np.sin(half) * w / 1.3]))
     gyro = measurement_for(_channel("angular_rate"), sym)
-    np.testing.assert_allclose(gyro(sym, t, y, None), C_SENSOR.T @ w, atol=1e-12)
+    np.testing.assert_allclose(_at(gyro, sym, t, y), C_SENSOR.T @ w, atol=1e-12)
     # attitude of the sensor frame: R(q) C
     Rs = np.asarray(quat_to_dcm(q_exact)) @ C_SENSOR
-    eul = measurement_for(_channel("euler321"), sym)(sym, t, y, None)
+    eul = _at(measurement_for(_channel("euler321"), sym), sym, t, y)
     np.testing.assert_allclose(np.asarray(euler321_to_dcm(*eul)), Rs, atol=1e-9)
-    qm = measurement_for(_channel("attitude_quat"), sym)(sym, t, y, None)
+    qm = _at(measurement_for(_channel("attitude_quat"), sym), sym, t, y)
     assert qm[0] >= 0
     np.testing.assert_allclose(np.asarray(quat_to_dcm(qm)), Rs, atol=1e-9)
 
