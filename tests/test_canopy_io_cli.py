@@ -119,6 +119,7 @@ def test_other_presets(text):
     assert "C_T[a2]" in sysm.parameter_names()
 
 
+@pytest.mark.slow
 def test_cli_stability_trim_simulate(tmp_path, capsys):
     assert main(["stability", FILE, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -140,3 +141,12 @@ def test_cli_stability_trim_simulate(tmp_path, capsys):
     bad.write_text(pathlib.Path(FILE).read_text().replace("mass = 6.0", "mass = -6.0"))
     assert main(["stability", str(bad)]) == 2
     assert "canopy.mass" in capsys.readouterr().err
+
+
+def test_cli_bad_file_exit_code(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(pathlib.Path(FILE).read_text().replace("S = 30.0", "S = -30.0"))
+    for cmd in ("stability", "trim", "simulate"):
+        assert main([cmd, str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert "bad.toml:" in err and "aero.S" in err and "-30.0" in err

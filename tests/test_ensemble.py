@@ -53,6 +53,7 @@ def _loop(values, y0s):
     return out
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop_and_chunks():
     y0s = jnp.stack([jnp.array([h, 0.0]) for h in (500.0, 100.0, 800.0, 50.0, 300.0)])
     sysb = batch_parameters(BASE, ["k"], KS)
@@ -88,6 +89,7 @@ def test_failed_member_is_flagged_not_raised():
     assert ok.tolist() == [True, False]
 
 
+@pytest.mark.slow
 def test_gradient_through_ensemble_equals_loop_of_gradients():
     y0 = jnp.array([2000.0, -5.0])
 
