@@ -72,7 +72,11 @@ def test_point_mass_inertia_and_parallel_axis():
     mass = 10.0
     Jbox_cm = mass / 12 * np.array([b * b + c * c, a * a + c * c, a * a + b * b, 0, 0, 0])
     props = compose_mass_properties(rigid_payload(mass, r, Jbox_cm))
-    Jcloud = sum(np.asarray(point_mass_inertia(mass / len(pts), p)) for p in pts)
+    x, y, z = pts.T * 1.0
+    mk = mass / len(pts)  # independent numpy reference: sums over the cloud
+    Jcloud = mk * np.array([np.sum(y * y + z * z), np.sum(x * x + z * z),
+                            np.sum(x * x + y * y), np.sum(x * y), np.sum(x * z),
+                            np.sum(y * z)])  # fmt: skip
     np.testing.assert_allclose(np.asarray(props.inertia), Jcloud, rtol=1e-3)
     np.testing.assert_allclose(np.asarray(props.r_c), r, rtol=1e-12)
 

@@ -663,5 +663,5 @@ def test_bad_inputs():
         jax.block_until_ready(f(jnp.asarray(up)))
     # Non-SPD parameters set later under with_parameters: NaN rates -> success False.
     s_bad = SYS.with_parameters(["lambda_22"], jnp.array([-200.0]))
-    tr = kj.simulate(s_bad, Y_GLIDE, 0.0, 1.0, ts=jnp.linspace(0, 1, 3))
+    tr = sim_main(s_bad, Y_GLIDE, CTRL0, jnp.linspace(0.0, 1.0, 41))
     assert not bool(tr.success)
