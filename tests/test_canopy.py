@@ -560,19 +560,30 @@ def test_gradients_vs_finite_differences_axial_start():
 def test_gradients_vs_finite_differences_every_parameter(start):
     x0, g, y0, skip, npar = _grad_setup(start)
     n = x0.shape[0]
-    hs = 2e-3 * np.maximum(1.0, np.abs(x0))
-    fd = _richardson(x0, np.diag(hs), y0, npar) / hs
+    # Steps of 2e-3 and 2e-4 of each value or of its group's scale (apparent masses
+    # and inertias ~100); the better of the two Richardson estimates is compared.
+    # (One step does not fit all: lambda_14 agrees to 2e-5 at h = 0.2 but drowns in
+    # the adaptive solver's noise at h = 0.002; lambda_13, 160 times more
+    # sensitive, needs the smaller step.)
     names = GRAD_NAMES + [f"control value {k}" for k in range(8)]
+    scale = np.array([100.0 if nm.startswith(("lambda_", "J_")) else 1.0
+                      for nm in names])  # fmt: skip
+    base = np.maximum(scale, np.abs(x0))
+    fds = [
+        _richardson(x0, np.diag(f * base), y0, npar) / (f * base) for f in (2e-3, 2e-4)
+    ]
+    # The finite-difference reference itself is good to ~1e-4 (adaptive-step noise),
+    # hence the tolerance.
+    bad = []
     for k in range(n):
         if k in skip:
             continue
-        np.testing.assert_allclose(
-            g[k],
-            fd[k],
-            rtol=1e-4,
-            atol=1e-7 * (1 + abs(fd[k])),
-            err_msg=f"d loss / d {names[k]}",
-        )
+        # Allowed: 5e-4 relative plus the finite differences' own error estimate
+        # (the spread of the two step sizes).
+        err = min(abs(g[k] - fd[k]) for fd in fds)
+        if err > 5e-4 * abs(g[k]) + 2e-6 + 2 * abs(fds[0][k] - fds[1][k]):
+            bad.append((names[k], g[k], [fd[k] for fd in fds]))
+    assert not bad, bad
     assert np.sum(np.abs(g) > 1e-6) > 60  # the test sees real sensitivities
 
 
