@@ -114,34 +114,75 @@ def simulate(
     if ts is None:
         ts = jnp.linspace(t0, t1, 201)
     ts = jnp.asarray(ts, dtype=y0.dtype)
-    solver = diffrax.Tsit5() if solver is None else solver
+    # Times go in as arrays so that new t0/t1/dt0 values reuse the compiled solve.
+    t0 = jnp.asarray(t0, dtype=y0.dtype)
+    t1 = jnp.asarray(t1, dtype=y0.dtype)
+    dt0 = None if dt0 is None else jnp.asarray(dt0, dtype=y0.dtype)
+    jump_ts = None if jump_ts is None else jnp.asarray(jump_ts, dtype=y0.dtype)
+    return _simulate_jit(
+        system,
+        y0,
+        t0,
+        t1,
+        ts,
+        controls,
+        diffrax.Tsit5() if solver is None else solver,
+        rtol,
+        atol,
+        dt0,
+        max_steps,
+        _make_adjoint(adjoint),
+        stop_at_ground,
+        jump_ts,
+    )
 
-    def field(t, y, args):
-        return system.vector_field(t, y, args)
 
+# The vector field and the event take the system through `args` (no closure over it),
+# so every call with a new parameter set of the same structure hits one compilation.
+def _field(t, y, args):
+    system, controls = args
+    return system.vector_field(t, y, controls)
+
+
+def _height(t, y, args, **kwargs):
+    system, _ = args
+    return system.termination_height(t, y)
+
+
+@eqx.filter_jit
+def _simulate_jit(
+    system,
+    y0,
+    t0,
+    t1,
+    ts,
+    controls,
+    solver,
+    rtol,
+    atol,
+    dt0,
+    max_steps,
+    adjoint,
+    stop_at_ground,
+    jump_ts,
+):
     event = None
     if stop_at_ground and system.termination_height(t0, y0) is not None:
+        event = diffrax.Event(_height, root_finder=optx.Newton(rtol=1e-10, atol=1e-10))
 
-        def cond_fn(t, y, args, **kwargs):
-            return system.termination_height(t, y)
-
-        event = diffrax.Event(cond_fn, root_finder=optx.Newton(rtol=1e-10, atol=1e-10))
-
-    controller = diffrax.PIDController(
-        rtol=rtol, atol=atol, jump_ts=None if jump_ts is None else jnp.asarray(jump_ts)
-    )
+    controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
     saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
+        diffrax.ODETerm(_field),
         solver,
         t0,
         t1,
         dt0,
         y0,
-        args=controls,
+        args=(system, controls),
         saveat=saveat,
         stepsize_controller=controller,
-        adjoint=_make_adjoint(adjoint),
+        adjoint=adjoint,
         event=event,
         max_steps=max_steps,
         throw=False,

@@ -83,3 +83,17 @@ def test_named_parameters_roundtrip():
     with pytest.raises(ValueError, match="unknown parameter name"):
         sysm.get_parameters(["nope"])
     assert isinstance(s2, eqx.Module)
+
+
+def test_new_parameter_values_and_times_reuse_one_compilation():
+    from kitejax._simulate import _simulate_jit
+
+    y0 = jnp.array([100.0, 0.0])
+    ts = jnp.linspace(0.0, 5.0, 11)
+    kj.simulate(_LinearDragFall(k=jnp.array(0.5), g=jnp.array(9.81)), y0, 0.0, 5.0, ts=ts)
+    before = _simulate_jit._cached._cache_size()
+    for k, t1 in [(0.3, 5.0), (0.7, 4.0), (1.1, 3.5)]:
+        sysm = _LinearDragFall(k=jnp.array(k), g=jnp.array(9.81))
+        traj = kj.simulate(sysm, y0 * k, 0.0, t1, ts=ts * t1 / 5.0)
+        assert bool(traj.success)
+    assert _simulate_jit._cached._cache_size() == before
