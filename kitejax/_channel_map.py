@@ -31,7 +31,9 @@ kind = "position_ned"
 frame = "lla"            # ned | enu | lla (lat/lon/alt -> NED about origin_lla)
 columns = ["latitude", "longitude", "altitude#2"]   # "#2": 2nd column of that name
 units = ["deg", "deg", "m"]
-sigma = [1.0, 1.0, 2.0]  # SI, per component (or one number)
+sigma = [1.0, 1.0, 2.0]  # SI, per component (or one number): white noise
+markov_sigma = [0.3, 0.3, 0.5]  # optional Gauss-Markov part (SI) ...
+markov_tau = 20.0        # ... with this correlation time (s): the fit then uses GLS
 latency = 0.2            # s
 hold = "drop"            # "drop": sample-and-hold repeats of the previous value -> gap
 
@@ -222,6 +224,8 @@ class ChannelSpec:
     sensor: SensorPlacement | None
     where: str  # "file:line" of the table, for messages
     columns_where: str
+    markov_sigma: tuple[float, ...] | None = None
+    markov_tau: float | None = None
 
 
 @dataclass(frozen=True)
@@ -415,6 +419,27 @@ def _parse_channel(doc: TomlDoc, name: str, sec: Section, meta: dict) -> Channel
             raise sec.error(f"sigma must be > 0, got {list(sigma)}", "sigma")
     else:
         sec.get_any("sigma", None)
+    markov_sigma, markov_tau = None, None
+    if "markov_sigma" in sec:
+        markov_sigma = _floats_or_scalar(sec, "markov_sigma", d, 0.0)
+        if not all(s >= 0 for s in markov_sigma):
+            raise sec.error(
+                f"markov_sigma must be >= 0, got {list(markov_sigma)}", "markov_sigma"
+            )
+        if sigma is None:
+            raise sec.error(
+                "markov_sigma (the Gauss-Markov part of the noise) needs the "
+                "white-noise 'sigma' of the channel too",
+                "markov_sigma",
+            )
+        markov_tau = sec.get_float("markov_tau", None, positive=True)
+        if markov_tau is None:
+            raise sec.error(
+                "markov_sigma needs markov_tau, the correlation time (s)",
+                "markov_sigma",
+            )
+    elif "markov_tau" in sec:
+        raise sec.error("markov_tau given without markov_sigma", "markov_tau")
     latency = sec.get_float("latency", 0.0)
     hold = sec.get_str("hold", "keep", choices=("keep", "drop"))
     sensor = None
@@ -434,6 +459,8 @@ def _parse_channel(doc: TomlDoc, name: str, sec: Section, meta: dict) -> Channel
         datum=datum,
         components=components,
         sigma=sigma,
+        markov_sigma=markov_sigma,
+        markov_tau=markov_tau,
         latency=latency,
         hold=hold,
         sensor=sensor,
@@ -816,6 +843,10 @@ def read_csv_text(
                 components=spec.components,
                 units=si_units,
                 sigma=None if spec.sigma is None else np.array(spec.sigma)[:d],
+                markov_sigma=None
+                if spec.markov_sigma is None
+                else np.array(spec.markov_sigma)[:d],
+                markov_tau=spec.markov_tau,
                 sensor=spec.sensor,
                 latency=spec.latency,
                 meta=meta,

@@ -146,6 +146,13 @@ class Channel:
     - `values`: (N, d) in SI units; `NaN` marks a missing sample (a gap).
     - `components`: the d component names; `units`: the SI unit of each.
     - `sigma`: (d,) nominal noise standard deviation in SI units, or `None`.
+    - `markov_sigma`, `markov_tau`: optional stated coloured part of the noise: a
+      first-order Gauss-Markov error (d,) standard deviation (SI) with correlation time
+      `markov_tau` (s) on top of the white `sigma` (e.g. GNSS position, barometer drift,
+      from a datasheet or a static test). The fit then weights this channel by the
+      full noise covariance (generalised least squares), so estimates and bounds
+      account for errors that are correlated over a large part of the record, which a
+      residual-based correction cannot see. Needs `sigma`.
     - `sensor`: the [`SensorPlacement`][], or `None` (at the reference point, aligned).
     - `latency`: known latency (s): the value stamped `t` was true at `t - latency`.
       Measurement models are evaluated at [`Channel.model_times`][].
@@ -160,6 +167,8 @@ class Channel:
     components: tuple[str, ...] = ()
     units: tuple[str, ...] = ()
     sigma: np.ndarray | None = None
+    markov_sigma: np.ndarray | None = None
+    markov_tau: float | None = None
     sensor: SensorPlacement | None = None
     latency: float = 0.0
     meta: Mapping[str, Any] = field(default_factory=dict)
@@ -222,6 +231,29 @@ class Channel:
             if not np.all(np.isfinite(sigma) & (sigma > 0)):
                 raise ValueError(f"{where}: sigma must be finite and > 0, got {sigma}")
             sigma.setflags(write=False)
+        markov_sigma, markov_tau = None, None
+        if self.markov_sigma is not None:
+            markov_sigma = np.broadcast_to(
+                np.array(self.markov_sigma, dtype=np.float64), (d,)
+            ).copy()
+            if not np.all(np.isfinite(markov_sigma) & (markov_sigma >= 0)):
+                raise ValueError(
+                    f"{where}: markov_sigma must be finite and >= 0, got {markov_sigma}"
+                )
+            if sigma is None:
+                raise ValueError(
+                    f"{where}: markov_sigma needs the white-noise sigma of the channel"
+                )
+            tau = None if self.markov_tau is None else float(self.markov_tau)
+            if tau is None or not (math.isfinite(tau) and tau > 0):
+                raise ValueError(
+                    f"{where}: markov_sigma needs markov_tau > 0 (s), got "
+                    f"{self.markov_tau!r}"
+                )
+            markov_sigma.setflags(write=False)
+            markov_tau = tau
+        elif self.markov_tau is not None:
+            raise ValueError(f"{where}: markov_tau given without markov_sigma")
         if self.sensor is not None and not isinstance(self.sensor, SensorPlacement):
             raise ValueError(f"{where}: sensor must be a SensorPlacement")
         latency = float(self.latency)
@@ -234,6 +266,8 @@ class Channel:
         object.__setattr__(self, "components", components)
         object.__setattr__(self, "units", units_)
         object.__setattr__(self, "sigma", sigma)
+        object.__setattr__(self, "markov_sigma", markov_sigma)
+        object.__setattr__(self, "markov_tau", markov_tau)
         object.__setattr__(self, "latency", latency)
         object.__setattr__(self, "meta", dict(self.meta))
 

@@ -297,7 +297,10 @@ class _ChannelData(eqx.Module):
     idx: Array  # (N,) int: row in the flattened (segments * L) save grid
     t: Array  # (N,) model times (s)
     z: Array  # (N, d) data with NaN replaced by 0
-    mask: Array  # (N, d) 1.0 present, 0.0 gap
+    mask: Array  # (N, d) 1.0 present, 0.0 gap or padding
+    # (d, N, N) lower-triangular whitening matrices for a stated coloured noise
+    # (Channel.markov_sigma), or None (white noise).
+    white: Array | None = None
 
 
 class _RecordData(eqx.Module):
@@ -420,8 +423,11 @@ class _Problem(eqx.Module):
         ):
             for (_, raw), cd, wc in zip(preds, data.channels, w, strict=True):
                 # Gaps: zero weight (jnp.where keeps NaN predictions there harmless).
-                r = jnp.where(cd.mask > 0, raw * wc[None, :], 0.0)
-                parts.append(r.reshape(-1))
+                r = jnp.where(cd.mask > 0, raw, 0.0)
+                if cd.white is not None:  # stated coloured noise: GLS whitening
+                    r = jnp.einsum("jab,bj->aj", cd.white, r)
+                    r = jnp.where(cd.mask > 0, r, 0.0)
+                parts.append((r * wc[None, :]).reshape(-1))
             if cont.shape[0]:
                 sc = self.cfg.continuity_weight / data.state_scale
                 parts.append((cont * sc[None, :]).reshape(-1))
@@ -492,6 +498,51 @@ def _record_channels(rec: FitRecord) -> list[str]:
     return [ch.name for ch in rec.log if ch.kind != "control"]
 
 
+def _bucket(n: int) -> int:
+    """Round a sample count up to one of a few sizes per octave (at most 12.5% more)."""
+    if n <= 64:
+        return int(n)
+    step = 1 << (int(math.floor(math.log2(n))) - 3)
+    return int(-(-n // step) * step)
+
+
+def _whitening(ch, t: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """(d, N, N) whitening matrices `W_j = chol(R_j)^{-1}` of a channel with a stated
+    Gauss-Markov noise part, or None.
+
+    Component j's noise covariance is `sigma_j^2 R_j` with `R_j = I + (s_j/sigma_j)^2
+    exp(-|t_a - t_b| / tau)` (white `sigma`, Gauss-Markov `markov_sigma` = s, `markov_tau`
+    = tau), restricted to the present samples (gap and padding rows are decoupled unit
+    rows, so their zero residuals stay zero). `W_j r_j / sigma_j` is then white with
+    unit variance: the generalised least-squares weighting. Rows are in time order, so
+    `W_j` is lower triangular and the whitened residual up to any time depends only on
+    the data up to that time (horizon windows stay consistent)."""
+    ms = getattr(ch, "markov_sigma", None)
+    if ms is None or not np.any(np.asarray(ms) > 0):
+        return None
+    d = mask.shape[1]
+    N = t.shape[0]
+    E = np.exp(-np.abs(t[:, None] - t[None, :]) / float(ch.markov_tau))
+    out = np.empty((d, N, N))
+    eye = np.eye(N)
+    for j in range(d):
+        m = mask[:, j]
+        ratio2 = (float(ms[j]) / float(ch.sigma[j])) ** 2
+        R = eye + ratio2 * E * m[:, None] * m[None, :]
+        Lc = np.linalg.cholesky(R)
+        out[j] = np.linalg.solve(Lc, eye)
+        out[j][np.triu_indices(N, 1)] = 0.0
+    return out
+
+
+def _whiten_np(cd: _ChannelData, raw: np.ndarray) -> np.ndarray:
+    """numpy: whitened raw residuals (N, d) of one channel (NaN/gaps as 0), unweighted."""
+    raw = np.where(np.isfinite(raw), raw, 0.0)
+    if cd.white is None:
+        return raw
+    return np.einsum("jab,bj->aj", np.asarray(cd.white), raw)
+
+
 def _build_record_data(
     rec: FitRecord, k: int, names: list[str], n: int, sim_scale
 ) -> tuple[_RecordData, float, float]:
@@ -513,7 +564,7 @@ def _build_record_data(
     # Segment of each union time: [tb_j, tb_{j+1}) with the last segment closed.
     seg = np.clip(np.searchsorted(tb, union, side="right") - 1, 0, K - 1)
     per = [union[seg == j] for j in range(K)]
-    L = max(1, max(len(p) for p in per))
+    L = _bucket(max(1, max(len(p) for p in per)))
     tsave = np.empty((K, L))
     flat_index = {}
     for j, p in enumerate(per):
@@ -523,16 +574,27 @@ def _build_record_data(
             flat_index[tt] = j * L + i
     cds = []
     for c in chans:
+        # Padded to a bucketed length (zero-weight rows at the end, at the last
+        # sample): logs of similar size (e.g. noise realisations with other gaps)
+        # then share every compiled function.
         tm = c.model_times
+        N = tm.shape[0]
+        pad = _bucket(N) - N
         idx = np.array([flat_index[tt] for tt in tm], dtype=np.int32)
+        idx = np.concatenate([idx, np.full(pad, idx[-1], np.int32)])
         mask = (~np.isnan(c.values)).astype(np.float64)
-        z = np.where(mask > 0, c.values, 0.0)
+        mask = np.concatenate([mask, np.zeros((pad, mask.shape[1]))])
+        z = np.where(mask[:N] > 0, c.values, 0.0)
+        z = np.concatenate([z, np.zeros((pad, z.shape[1]))])
+        tp = np.concatenate([tm, np.full(pad, tm[-1])])
+        white = _whitening(c, tp, mask)
         cds.append(
             _ChannelData(
                 idx=jnp.asarray(idx),
-                t=jnp.asarray(tm),
+                t=jnp.asarray(tp),
                 z=jnp.asarray(z),
                 mask=jnp.asarray(mask),
+                white=None if white is None else jnp.asarray(white),
             )
         )
     jump = None
@@ -794,6 +856,14 @@ def _rms(r: np.ndarray) -> np.ndarray:
         return np.sqrt(ss.sum(axis=0) / n)
 
 
+def _noise_residual(cd: _ChannelData, ch, raw) -> np.ndarray:
+    """Residuals of one channel as the noise model sees them: whitened when the
+    channel states a coloured part, unpadded, NaN at gaps (for noise levels)."""
+    N = ch.values.shape[0]
+    r = _whiten_np(cd, np.asarray(raw))[:N]
+    return np.where(ch.valid, r, np.nan)
+
+
 def _initial_sigma(rec, names, preds_k, reestimate: bool):
     """Start noise levels: record override, else channel sigma, else RMS of the start
     residuals. When the noise is re-estimated anyway, the start level is at least the
@@ -804,8 +874,7 @@ def _initial_sigma(rec, names, preds_k, reestimate: bool):
     given = dict(rec.sigma or {})
     for nm, pred in zip(names, preds_k, strict=True):
         ch = rec.log[nm]
-        r = np.where(ch.valid, np.asarray(pred), np.nan)
-        rms = _rms(r)
+        rms = _rms(np.asarray(pred))
         rms = np.where(np.isfinite(rms) & (rms > 0), rms, 0.0)
         if nm in given:
             s = np.broadcast_to(np.asarray(given[nm], float), (ch.dim,)).copy()
@@ -1084,8 +1153,12 @@ def fit(
             r,
             nm,
             [
-                np.where((r.log[c].model_times <= h0)[:, None], np.asarray(raw), np.nan)
-                for c, (_, raw) in zip(nm, preds0[k][0], strict=True)
+                np.where(
+                    (r.log[c].model_times <= h0)[:, None],
+                    _noise_residual(datas[k].channels[j], r.log[c], raw),
+                    np.nan,
+                )
+                for j, (c, (_, raw)) in enumerate(zip(nm, preds0[k][0], strict=True))
             ],
             reestimate_noise,
         )
@@ -1190,7 +1263,7 @@ def fit(
         for k, (r, nm) in enumerate(zip(records, chan_names, strict=True)):
             sk = []
             for j, c in enumerate(nm):
-                res = np.where(r.log[c].valid, np.asarray(preds[k][0][j][1]), np.nan)
+                res = _noise_residual(datas[k].channels[j], r.log[c], preds[k][0][j][1])
                 s = _rms(res)
                 s = np.where(np.isfinite(s) & (s > 0), s, sigmas[k][j])
                 change = max(change, float(np.max(np.abs(s / sigmas[k][j] - 1.0))))
@@ -1218,26 +1291,34 @@ def fit(
     values_all = np.asarray(problem.physical(theta))
     root_fin = problem.root_at(theta)
     preds = _evaluate_jit(lsq, theta, w)[0]
-    residuals, predictions, layout = [], [], []
-    off = 0
+    residuals, predictions, layout, keep = [], [], [], []
+    off = poff = 0
     for k, (r, nm) in enumerate(zip(records, chan_names, strict=True)):
         rk, pk = {}, {}
         for j, c in enumerate(nm):
-            p, raw = (np.asarray(a) for a in preds[k][0][j])
             ch = r.log[c]
+            N, d = ch.values.shape
+            p, raw = (np.asarray(a)[:N] for a in preds[k][0][j])
             pk[c] = p
             rk[c] = np.where(ch.valid, raw, np.nan)
-            N, d = ch.values.shape
             layout.append((k, c, off, N, d))
             off += N * d
+            # The padding rows (zero weight, after the channel's samples) are dropped.
+            keep.append(poff + np.arange(N * d))
+            poff += datas[k].channels[j].mask.shape[0] * d
         K = int(r.segments)
         if K > 1:
             layout.append((k, "#continuity", off, K - 1, n))
             off += (K - 1) * n
+            keep.append(poff + np.arange((K - 1) * n))
+            poff += (K - 1) * n
         residuals.append(rk)
         predictions.append(pk)
-    if off < r_fin.shape[0]:
-        layout.append((-1, "#prior", off, r_fin.shape[0] - off, 1))
+    if poff < r_fin.shape[0]:
+        layout.append((-1, "#prior", off, r_fin.shape[0] - poff, 1))
+        keep.append(np.arange(poff, r_fin.shape[0]))
+    keep = np.concatenate(keep)
+    J_phys, r_fin = J_phys[keep], r_fin[keep]
     result = FitResult(
         names=[u.name for u in unknowns_t],
         values=values_all,
@@ -1307,8 +1388,8 @@ def _windowed(problem: _Problem, h: float) -> _Problem:
 def _nonfinite_channels(problem, r, records, chan_names) -> str:
     bad, off = [], 0
     for k, (rec, nm) in enumerate(zip(records, chan_names, strict=True)):
-        for c in nm:
-            N, d = rec.log[c].values.shape
+        for j, c in enumerate(nm):
+            N, d = problem.data[k].channels[j].mask.shape
             if not np.all(np.isfinite(r[off : off + N * d])):
                 bad.append(f"record {k} channel {c!r}")
             off += N * d

@@ -15,7 +15,8 @@ uses (`kitejax._measurement`), and corrupts each channel the way real sensors do
 - random gaps: a Poisson process of outages with exponential durations (NaN runs).
 
 The written folder holds `log.csv` (one time column, NaN where a channel has no
-sample), `map.toml` (its channel map: nominal sigma = white-noise sigma, latency),
+sample), `map.toml` (its channel map: nominal sigma = white-noise sigma, the Gauss-Markov part as
+`markov_sigma`/`markov_tau` (the sensor's stated noise model), latency),
 `system.toml` (the true system), `truth.json` (true parameters, initial state, noise
 settings and the drawn biases, seed) and a `README.md` with the regenerating command.
 Everything is a deterministic function of the inputs and the seed (numpy PCG64 streams
@@ -413,6 +414,13 @@ def _map_text(suite: SensorSuite, specs: Sequence[SensorSpec], columns) -> str:
             units = default_components(spec.kind, spec.dim)[1]
         lines.append("units = [" + ", ".join(f'"{u}"' for u in units) + "]")
         lines.append("sigma = [" + ", ".join(repr(float(s)) for s in spec.sigma) + "]")
+        if spec.markov_sigma and any(spec.markov_sigma):
+            lines.append(
+                "markov_sigma = ["
+                + ", ".join(repr(float(s)) for s in spec.markov_sigma)
+                + "]"
+            )
+            lines.append(f"markov_tau = {float(spec.markov_tau)!r}")
         if spec.latency:
             lines.append(f"latency = {spec.latency!r}")
         if spec.sensor is not None:
