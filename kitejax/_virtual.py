@@ -15,8 +15,9 @@ uses (`kitejax._measurement`), and corrupts each channel the way real sensors do
 - random gaps: a Poisson process of outages with exponential durations (NaN runs).
 
 The written folder holds `log.csv` (one time column, NaN where a channel has no
-sample), `map.toml` (its channel map: nominal sigma = white-noise sigma, the Gauss-Markov part as
-`markov_sigma`/`markov_tau` (the sensor's stated noise model), latency),
+sample), `map.toml` (its channel map: nominal sigma = white-noise sigma, the
+Gauss-Markov part as `markov_sigma`/`markov_tau` (the sensor's stated noise model),
+latency),
 `system.toml` (the true system), `truth.json` (true parameters, initial state, noise
 settings and the drawn biases, seed) and a `README.md` with the regenerating command.
 Everything is a deterministic function of the inputs and the seed (numpy PCG64 streams

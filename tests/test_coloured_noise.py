@@ -5,12 +5,11 @@ the estimator's scatter against its bound, and through the channel map."""
 
 import numpy as np
 import pytest
+from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
 
 from kitejax._channel_map import ConfigError, channel_map_from_text, read_csv_text
 from kitejax._flightlog import Channel, FlightLog
 from kitejax._identify import FitRecord, _bucket, _whitening, fit
-
-from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
 
 T = np.linspace(0.0, 4.0, 81)
 SW, SM, TAU = 0.05, 0.08, 1.5  # white, Gauss-Markov sigma, correlation time (s)
