@@ -123,6 +123,43 @@ def regenerate(seed: int, folder: str) -> str:
     return folder
 
 
+def calibration_figure(path, names, est, std_c, std_p):
+    """Scatter / bound ratio per parameter (with the +-30 % band and the sampling
+    band of a standard deviation from n fits) and the pooled z-scores."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = est.shape[0]
+    scatter = est.std(axis=0, ddof=1)
+    rc = scatter / std_c.mean(axis=0)
+    rp = scatter / std_p.mean(axis=0)
+    fig, (a1, a2) = plt.subplots(
+        1, 2, figsize=(14, 5.5), gridspec_kw=dict(width_ratios=[3, 1])
+    )
+    x = np.arange(len(names))
+    a1.axhspan(0.7, 1.3, color="0.9", label="+-30 %")
+    band = 1.96 / np.sqrt(2 * (n - 1))
+    a1.axhspan(1 - band, 1 + band, color="0.75", label=f"95 % sampling band (n={n})")
+    a1.plot(x, rc, "o", color="C0", label="scatter / mean std (coloured-corrected)")
+    a1.plot(x, rp, "x", color="C3", label="scatter / mean std (plain CRB)")
+    a1.axhline(1.0, color="k", lw=0.8)
+    a1.set_xticks(x, names, rotation=70, fontsize=8)
+    a1.set_ylabel("empirical scatter / standard error")
+    a1.set_title(f"calibration over {n} noise realisations")
+    a1.legend(fontsize=8, loc="upper left")
+    z = (est / std_c).ravel()
+    zz = np.linspace(-4, 4, 200)
+    a2.hist(z, bins=40, range=(-4, 4), density=True, color="C0", alpha=0.6)
+    a2.plot(zz, np.exp(-0.5 * zz**2) / np.sqrt(2 * np.pi), "k", label="N(0, 1)")
+    a2.set_xlabel("(estimate - truth) / std (all parameters)")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--calibration", type=int, default=50)
@@ -220,6 +257,7 @@ def main() -> int:
             progress=True,
             uncertainty=False,
             max_sim_steps=10_000,
+            horizons=args.horizons,
         )
         wall_fd = time.perf_counter() - t0
         diff = np.abs(res_fd.values[:m] - res.values[:m]) / u.std_coloured
@@ -255,6 +293,8 @@ def main() -> int:
             )
             t1 = time.perf_counter()
             rs = fit(st, r0, free, progress=None, max_sim_steps=10_000)
+            if not rs.converged:
+                print(f"realisation {s}: {rs.status}: {rs.message}", flush=True)
             walls.append(time.perf_counter() - t1)
             tvs = truth_values(rs.names[:m], tr, np.array(tr["y0"]), system_true)
             est.append(rs.values[:m] - tvs)
@@ -273,6 +313,9 @@ def main() -> int:
             )
         est, std_p, std_c = np.array(est), np.array(std_p), np.array(std_c)
         scatter = est.std(axis=0, ddof=1)
+        calibration_figure(
+            os.path.join(OUT, "calibration.png"), res.names[:m], est, std_c, std_p
+        )
         ratio_c = scatter / std_c.mean(axis=0)
         ratio_p = scatter / std_p.mean(axis=0)
         print("\ncalibration: empirical scatter / mean standard error")

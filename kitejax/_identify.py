@@ -417,9 +417,14 @@ class _Problem(eqx.Module):
 
     def __call__(self, theta, weights):
         """Weighted residuals. `weights`: per record, per channel (d,) 1/sigma."""
+        return self.evaluate(theta, weights)[0]
+
+    def evaluate(self, theta, weights):
+        """(weighted residuals, predictions as [`_Problem.predictions`][])."""
         parts = []
+        predictions = self.predictions(theta)
         for (preds, cont, _), data, w in zip(
-            self.predictions(theta), self.data, weights, strict=True
+            predictions, self.data, weights, strict=True
         ):
             for (_, raw), cd, wc in zip(preds, data.channels, w, strict=True):
                 # Gaps: zero weight (jnp.where keeps NaN predictions there harmless).
@@ -439,7 +444,7 @@ class _Problem(eqx.Module):
         ]
         if pri:
             parts.append(jnp.stack(pri))
-        return jnp.concatenate(parts)
+        return jnp.concatenate(parts), predictions
 
 
 # Finite-difference Jacobians (for comparison with the exact forward-mode ones): a
@@ -469,9 +474,12 @@ class _LSQFn(eqx.Module):
     fd_step: float | None = eqx.field(static=True, default=None)
 
     def __call__(self, theta, weights):
+        # aux: the predictions (not differentiated), so that one solver step yields
+        # residual, Jacobian and predictions at its accepted point.
         if self.fd_step is None:
-            return self.problem(theta, weights), None
-        return _fd_wrap(self.problem, self.fd_step)(theta, weights), None
+            return self.problem.evaluate(theta, weights)
+        r = _fd_wrap(self.problem, self.fd_step)(theta, weights)
+        return r, self.problem.predictions(theta)
 
 
 # ----------------------------------------------------------------------------------------
@@ -760,35 +768,33 @@ class FitResult:
 # ----------------------------------------------------------------------------------------
 
 
-@eqx.filter_jit
-def _evaluate_compiled(fn, theta, weights):
-    """(per-record predictions, weighted residuals, their Jacobian) in ONE compiled
-    function: with forward mode the primal is computed once alongside the tangents, and
-    a single compilation of the (expensive) simulation serves every evaluation outside
-    the solver step."""
-
-    def f(th):
-        r = fn(th, weights)[0]
-        return r, (fn.problem.predictions(th), r)
-
-    J, (preds, r) = jax.jacfwd(f, has_aux=True)(theta)
-    return preds, r, J
-
-
 _EVAL_MEMO: dict = {}
 
 
-def _evaluate_jit(fn, theta, weights):
-    """Memoised [`_evaluate_compiled`][] (the driver asks for residual, Jacobian and
-    predictions at the same point in several places)."""
-    key = (
+def _memo_key(fn, theta, weights):
+    return (
         id(fn),
         np.asarray(theta).tobytes(),
         tuple(np.asarray(w).tobytes() for w in jax.tree_util.tree_leaves(weights)),
     )
+
+
+def _evaluate_jit(fn, theta, weights):
+    """(per-record predictions, weighted residuals, their Jacobian) at `theta`.
+
+    Served by the solver step itself (one optimistix Levenberg-Marquardt step from a
+    fresh state evaluates and linearises the problem at its start point): the driver
+    then compiles the expensive simulation once, for `_solver_step`, instead of once
+    more for a separate evaluation. Every solver step also memoises its accepted
+    point, so the driver's convergence tests and noise re-estimation are free."""
+    key = _memo_key(fn, theta, weights)
     if key not in _EVAL_MEMO:
-        _EVAL_MEMO.clear()
-        _EVAL_MEMO[key] = (fn, _evaluate_compiled(fn, theta, weights))
+        solver = _SOLVERS["lm"]
+        options = dict(jac="fwd")
+        state = _init_state(solver, fn, jnp.asarray(theta), weights, options)
+        _solver_step(solver, fn, jnp.asarray(theta), weights, options, state)
+        if key not in _EVAL_MEMO:  # (theta is the accepted point of a first step)
+            raise RuntimeError("internal: the evaluation step did not memoise theta")
     return _EVAL_MEMO[key][1]
 
 
@@ -797,13 +803,39 @@ def _residual_jit(fn, theta, weights):
 
 
 def _jacobian_jit(fn, theta, weights):
-    return _evaluate_jit(fn, theta, weights)[2]
+    J = _evaluate_jit(fn, theta, weights)[2]
+    if not isinstance(J, jax.Array):  # materialised on demand from the step's state
+        J = _state_jacobian(J)
+        key = _memo_key(fn, theta, weights)
+        _EVAL_MEMO[key] = (fn, _EVAL_MEMO[key][1][:2] + (J,))
+    return J
 
 
 @eqx.filter_jit
+def _state_jacobian(state):
+    """The Jacobian at a step's accepted point, from its linearisation (separately
+    compiled: materialising it inside every step would double the step's cost)."""
+    return state.f_info.jac.as_matrix()
+
+
+_N_MODEL_EVALUATIONS = [0]  # simulations with Jacobian (= compiled solver steps) run
+
+
 def _solver_step(solver, fn, y, args, options, state):
+    """One optimistix step; returns (y, state, cost) at the accepted point and memoises
+    (predictions, residual, Jacobian) there."""
+    y, state, cost, r, aux = _solver_step_compiled(solver, fn, y, args, options, state)
+    _N_MODEL_EVALUATIONS[0] += 1
+    _EVAL_MEMO.clear()
+    _EVAL_MEMO[_memo_key(fn, y, args)] = (fn, (aux, r, state))
+    return y, state, cost
+
+
+@eqx.filter_jit
+def _solver_step_compiled(solver, fn, y, args, options, state):
     y, state, _ = solver.step(fn, y, args, options, state, frozenset())
-    return y, state, 0.5 * jnp.sum(state.f_info.residual**2)
+    r = state.f_info.residual
+    return y, state, 0.5 * jnp.sum(r**2), r, state.aux
 
 
 # The solver state's static part holds closure-converted jaxprs, compared by identity.
@@ -845,6 +877,17 @@ def _cosine(J, r) -> float:
     with np.errstate(invalid="ignore", divide="ignore"):
         c = np.where(denom > 0, np.abs(g) / denom, 0.0)
     return float(np.max(c)) if c.size else 0.0
+
+
+def _decrement(J, r) -> float:
+    """Cost decrease a full Gauss-Newton step would give: `0.5 |P_J r|^2`."""
+    if J.shape[1] == 0:
+        return 0.0
+    norms = np.linalg.norm(J, axis=0)
+    Jn = J / np.where(norms > 0, norms, 1.0)[None, :]
+    U, sv, _ = np.linalg.svd(Jn, full_matrices=False)
+    keep = sv > 1e-12 * max(sv[0], 1e-300)
+    return float(0.5 * np.sum((U[:, keep].T @ r) ** 2))
 
 
 def _rms(r: np.ndarray) -> np.ndarray:
@@ -905,6 +948,7 @@ def fit(
     cost_rtol: float = 1e-7,
     step_tol: float = 1e-6,
     grad_tol: float = 1e-4,
+    decrement_tol: float = 1e-3,
     divergence_factor: float = 1e4,
     max_rejections: int = 25,
     rtol: float = 1e-7,
@@ -915,7 +959,8 @@ def fit(
     stop_at_ground: bool = False,
     horizons: Sequence[float] | None = None,
     learning_rate: float = 1e-2,
-    fd_step: float = 1e-6,
+    fd_step: float | None = None,
+    start: Literal["given", "equation-error"] = "given",
     uncertainty: bool = True,
     throw: bool = False,
     progress: Callable[[str], None] | bool | None = None,
@@ -931,13 +976,22 @@ def fit(
       (optimistix Gauss-Newton, undamped) or `"adam"` (optax first-order on the cost,
       reverse-mode gradients; for very many parameters).
     - `jac`: `"fwd"` exact forward-mode Jacobians (default) or `"fd"` central finite
-      differences with relative step `fd_step` (for comparison).
+      differences with step `fd_step` in the scaled parameters (for comparison;
+      default `sqrt(rtol)`: the adaptive solver's own error, of order `rtol`, would
+      swamp the difference quotient of a smaller step).
     - `max_steps`: solver steps per outer iteration.
     - `outer_iterations`, `reestimate_noise`: noise re-estimation rounds.
     - `cost_rtol`, `step_tol`, `grad_tol`: convergence on relative cost change, largest
       change of a scaled parameter, and the largest cosine between the residual vector
       and a Jacobian column (a scale-free gradient test). All three must hold (or the
       solver's own Cauchy test together with the gradient test).
+    - `decrement_tol`: or, statistically: converged when the full Gauss-Newton step
+      from the current iterate would lower the cost (chi-square/2 units with the noise
+      weights) by less than this. A decrement `d` is a step of `sqrt(2 d)` in the
+      metric of the Fisher information, i.e. the default 1e-3 stops once the remaining
+      step is below 0.045 standard errors, so iterations that only polish digits far
+      below the statistical uncertainty are skipped. The growing-horizon stages use
+      0.5 (under one standard error of their window: they only need the basin).
     - `divergence_factor`: stop ("diverged") if the cost exceeds the best cost by this
       factor; `max_rejections`: stop ("stalled") after this many consecutive rejected
       Levenberg-Marquardt steps. Non-finite residuals stop the fit too. The best
@@ -952,6 +1006,13 @@ def fit(
       record, fit the data up to each of these times (s) in turn, each from the
       previous estimate (the windowed problems share one compilation). For unstable
       systems whose simulation from a poor start diverges late in the record.
+    - `start`: `"given"` (the system's values) or `"equation-error"`: replace the start
+      values of the free parameters that enter the equations linearly (the
+      aerodynamic weights) by an equation-error least-squares estimate from
+      states reconstructed out of the logs (canopy systems with gyro, accelerometer,
+      attitude, GNSS velocity and position or altitude channels; see
+      `kitejax._equation_error`). Apparent masses and other parameters keep their
+      given start values.
     - `uncertainty`: run `kitejax._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
       result with a non-converged status.
@@ -961,6 +1022,7 @@ def fit(
     **Returns:** a [`FitResult`][].
     """
     t_start = time.perf_counter()
+    evals_start = _N_MODEL_EVALUATIONS[0]
     if isinstance(records, FitRecord):
         records = [records]
     records = list(records)
@@ -992,6 +1054,20 @@ def fit(
             raise ValueError(f"record {k}: y0 is not finite: {np.asarray(y0)}")
         y0s.append(y0)
 
+    if start not in ("given", "equation-error"):
+        raise ValueError(f"start must be 'given' or 'equation-error', got {start!r}")
+    if start == "equation-error":
+        from ._equation_error import equation_error_values
+
+        ee = equation_error_values(
+            system,
+            records,
+            [f if isinstance(f, str) else f.name for f in free],
+            measurements=meas,
+            say=say,
+        )
+        if ee:
+            system = system.with_parameters(list(ee), np.array(list(ee.values())))
     resolved = resolve_parameters(system, records, free, measurements=meas)
     cfg = _SimConfig(
         rtol=rtol,
@@ -1119,6 +1195,8 @@ def fit(
     def weights_of(sig):
         return tuple(tuple(jnp.asarray(1.0 / s) for s in sk) for sk in sig)
 
+    if fd_step is None:
+        fd_step = math.sqrt(max(rtol, 1e-16))
     lsq = _LSQFn(problem, fd_step=fd_step if jac == "fd" else None)
     horizons = sorted(float(h) for h in (horizons or ()))
     t_last = max(sp[1] for sp in spans)
@@ -1179,7 +1257,31 @@ def fit(
     theta = theta0
     status, message = "max_steps", ""
     it_total = 0
-    tol_state = dict(cost_rtol=cost_rtol, step_tol=step_tol, grad_tol=grad_tol)
+    tol_state = dict(
+        cost_rtol=cost_rtol,
+        step_tol=step_tol,
+        grad_tol=grad_tol,
+        decrement_tol=decrement_tol,
+    )
+    # Horizon stages only have to bring the estimate into the full record's basin.
+    tol_horizon = dict(tol_state, decrement_tol=max(decrement_tol, 0.5))
+
+    def reestimate(theta, w, lsq_k, h=math.inf):
+        """ML noise levels from the residuals (up to time h); (sigmas, change)."""
+        preds = _evaluate_jit(lsq_k, theta, w)[0]
+        new, change = [], 0.0
+        for k, (r, nm) in enumerate(zip(records, chan_names, strict=True)):
+            sk = []
+            for j, c in enumerate(nm):
+                res = _noise_residual(datas[k].channels[j], r.log[c], preds[k][0][j][1])
+                res = np.where((r.log[c].model_times <= h)[:, None], res, np.nan)
+                s = _rms(res)
+                s = np.where(np.isfinite(s) & (s > 0), s, sigmas[k][j])
+                change = max(change, float(np.max(np.abs(s / sigmas[k][j] - 1.0))))
+                sk.append(s)
+            new.append(sk)
+        return new, change
+
     grad_cos = float("nan")
     # Growing-horizon continuation: fit the record up to each horizon in turn, each
     # from the previous estimate, before the full record (for unstable systems whose
@@ -1192,13 +1294,14 @@ def fit(
             lsq_h,
             theta,
             weights_of(sigmas),
-            max_steps,
-            tol_state,
+            min(max_steps, 30),
+            tol_horizon,
             divergence_factor,
             max_rejections,
             history,
             -1,
             say,
+            check_start=False,
         )
         it_total += its
         n_eval += nev
@@ -1207,6 +1310,9 @@ def fit(
             status, message = st, f"at horizon {h:g} s: {msg}"
             break
         theta = theta_h
+        if reestimate_noise:  # the start levels are inflated by the start residuals
+            sigmas, _ = reestimate(theta, weights_of(sigmas), lsq_h, h)
+            n_eval += 1
     for outer in range(max(1, outer_iterations if reestimate_noise else 1)):
         if status == "diverged":
             break
@@ -1257,19 +1363,7 @@ def fit(
         if not reestimate_noise:
             break
         # Noise re-estimation: ML estimate of a diagonal covariance from the residuals.
-        preds = _evaluate_jit(lsq, theta, w)[0]
-        new = []
-        change = 0.0
-        for k, (r, nm) in enumerate(zip(records, chan_names, strict=True)):
-            sk = []
-            for j, c in enumerate(nm):
-                res = _noise_residual(datas[k].channels[j], r.log[c], preds[k][0][j][1])
-                s = _rms(res)
-                s = np.where(np.isfinite(s) & (s > 0), s, sigmas[k][j])
-                change = max(change, float(np.max(np.abs(s / sigmas[k][j] - 1.0))))
-                sk.append(s)
-            new.append(sk)
-        sigmas = new
+        sigmas, change = reestimate(theta, w, lsq)
         say(f"outer {outer}: noise re-estimated, largest relative change {change:.3g}")
         history.append(dict(outer=outer, event="noise", sigma_change=change))
         if change < 0.02 and status == "converged":
@@ -1283,9 +1377,13 @@ def fit(
     r_fin = np.asarray(_residual_jit(lsq, theta, w))
     n_eval += 2
     grad_cos = _cosine(J_theta, r_fin)
-    if status == "converged" and grad_cos > 10 * grad_tol:
+    decrement = _decrement(J_theta, r_fin)
+    if status == "converged" and grad_cos > 10 * grad_tol and decrement > decrement_tol:
         status = "max_steps"
-        message += f"; after noise re-estimation the gradient cosine is {grad_cos:.2e}"
+        message += (
+            f"; after noise re-estimation the gradient cosine is {grad_cos:.2e} and a "
+            f"Gauss-Newton step would lower the cost by {decrement:.2e}"
+        )
     dp_diag = np.diag(np.asarray(jax.jacfwd(problem.physical)(theta)))
     J_phys = J_theta / np.where(dp_diag != 0, dp_diag, 1.0)[None, :]
     values_all = np.asarray(problem.physical(theta))
@@ -1340,7 +1438,11 @@ def fit(
         measurements=list(root_fin.measurements),
         history=history,
         n_iterations=it_total,
-        n_evaluations=n_eval,
+        # every model evaluation (simulation with its Jacobian) is one solver step
+        # (optax: plus its gradient evaluations)
+        n_evaluations=_N_MODEL_EVALUATIONS[0]
+        - evals_start
+        + (n_eval if method == "adam" else 0),
         wall_time=0.0,
         records=records,
         channel_names=chan_names,
@@ -1407,10 +1509,27 @@ _SOLVERS = {
 
 
 def _run_optimistix(
-    method, lsq, theta, w, max_steps, tol, div, max_rej, history, outer, say
+    method,
+    lsq,
+    theta,
+    w,
+    max_steps,
+    tol,
+    div,
+    max_rej,
+    history,
+    outer,
+    say,
+    check_start=True,
 ):
     """Step an optimistix least-squares solver; returns (best theta, status, message,
-    iterations, evaluations, gradient cosine)."""
+    iterations, evaluations, gradient cosine).
+
+    Besides the cost/step/gradient tests, the Gauss-Newton decrement (the cost decrease
+    a full step would give) is tested at the start (`check_start`), after accepted
+    steps with a small decrease, and at the best point when a step is first rejected:
+    Levenberg-Marquardt steps that are rejected at a point that is already
+    statistically converged are then not paid for."""
     solver = _SOLVERS[method]
     options = dict(jac="fwd")
     state = _init_state(solver, lsq, theta, w, options)
@@ -1422,6 +1541,19 @@ def _run_optimistix(
     n_eval = 0
     grad_cos = float("nan")
     t_iter = time.perf_counter()
+    checked = None  # the best point whose decrement was last tested
+
+    def converged_at(th):
+        nonlocal n_eval, grad_cos
+        J = np.asarray(_jacobian_jit(lsq, th, w))
+        r = np.asarray(_residual_jit(lsq, th, w))
+        n_eval += 2
+        grad_cos = _cosine(J, r)
+        dec = _decrement(J, r)
+        history[-1]["gradient_cosine"] = grad_cos
+        history[-1]["decrement"] = dec
+        return dec, dec < tol["decrement_tol"]
+
     for step in range(max_steps + 1):
         y, state, cost = _solver_step(solver, lsq, y, w, options, state)
         n_eval += 1
@@ -1433,6 +1565,8 @@ def _run_optimistix(
         if step == 0:
             # The first step only evaluates the start point.
             accepted = True
+        elif accepted and dstep == 0.0:
+            accepted = False  # a collapsed trust region: no progress
         now = time.perf_counter()
         history.append(
             dict(
@@ -1453,6 +1587,22 @@ def _run_optimistix(
             trial_nonfinite = True
         if accepted and math.isfinite(cost) and cost < best_cost:
             best_theta, best_cost = y, cost
+        if (step == 0 and check_start and math.isfinite(cost)) or (
+            not accepted and rejections == 0 and checked is not best_theta
+        ):
+            checked = best_theta
+            dec, ok = converged_at(best_theta)
+            if ok:
+                where = "the start" if step == 0 else f"iteration {step}"
+                return (
+                    best_theta,
+                    "converged",
+                    f"converged at {where}: a Gauss-Newton step would lower the cost "
+                    f"by {dec:.2e} (a step of {math.sqrt(2 * dec):.2g} standard errors)",
+                    step,
+                    n_eval,
+                    grad_cos,
+                )
         if trial_nonfinite or (math.isfinite(best_cost) and cost > div * best_cost):
             return (
                 best_theta,
@@ -1476,13 +1626,18 @@ def _run_optimistix(
             r = np.asarray(_residual_jit(lsq, best_theta, w))
             n_eval += 2
             grad_cos = _cosine(J, r)
-            if grad_cos < tol["grad_tol"]:
+            dec = _decrement(J, r)
+            # The cost of an adaptive ODE solution is not smooth below roughly rtol
+            # relative: there the predicted decrease cannot be realised any more.
+            if grad_cos < tol["grad_tol"] or dec < 10 * tol["decrement_tol"]:
                 return (
                     best_theta,
                     "converged",
                     (
-                        f"no further decrease after {step} iterations and the gradient "
-                        f"cosine is {grad_cos:.2e}"
+                        f"no further decrease after {step} iterations (the numerical "
+                        f"floor of the cost); the gradient cosine is {grad_cos:.2e} "
+                        f"and a Gauss-Newton step would lower the cost by {dec:.2e} "
+                        f"(a step of {math.sqrt(2 * dec):.2g} standard errors)"
                     ),
                     step,
                     n_eval,
@@ -1500,13 +1655,25 @@ def _run_optimistix(
         if accepted and step:
             rel = (prev_cost - cost) / max(abs(prev_cost), 1e-300)
             small = abs(rel) < tol["cost_rtol"] and dstep < tol["step_tol"]
-            if small or bool(state.terminate):
-                J = np.asarray(_jacobian_jit(lsq, y, w))
-                r = np.asarray(_residual_jit(lsq, y, w))
-                n_eval += 2
-                grad_cos = _cosine(J, r)
-                history[-1]["gradient_cosine"] = grad_cos
-                if grad_cos < tol["grad_tol"]:
+            # A small accepted decrease: test the Gauss-Newton decrement (one Jacobian).
+            near = prev_cost - cost < 10 * tol["decrement_tol"]
+            if small or near or bool(state.terminate):
+                dec, ok = converged_at(y)
+                checked = y if y is best_theta else checked
+                if ok:
+                    return (
+                        y,
+                        "converged",
+                        (
+                            f"converged after {step} iterations: a Gauss-Newton step "
+                            f"would lower the cost by {dec:.2e} (a step of "
+                            f"{math.sqrt(2 * dec):.2g} standard errors)"
+                        ),
+                        step,
+                        n_eval,
+                        grad_cos,
+                    )
+                if (small or bool(state.terminate)) and grad_cos < tol["grad_tol"]:
                     return (
                         best_theta,
                         "converged",

@@ -185,6 +185,23 @@ SENSOR_PRESETS: dict[str, tuple[SensorSpec, ...]] = {
             sensor=SensorPlacement(position=np.array([1.1, 0.05, 0.0])),
         ),
     ),
+    # An AHRS's attitude solution (3-2-1 Euler angles: yaw, pitch, roll): heading
+    # worse than the tilt, and slowly wandering (Gauss-Markov, 10 s).
+    "ahrs-50hz": (
+        SensorSpec(
+            name="ahrs",
+            kind="euler321",
+            rate=50.0,
+            sigma=(1.0 * _DEG, 0.3 * _DEG, 0.3 * _DEG),
+            markov_sigma=(1.0 * _DEG, 0.3 * _DEG, 0.3 * _DEG),
+            markov_tau=10.0,
+            quantum=0.01 * _DEG,
+            gap_rate=0.002,
+            gap_length=0.05,
+            gap_group="imu",
+            sensor=SensorPlacement(position=np.array([1.1, 0.05, 0.0])),
+        ),
+    ),
     "baro-20hz": (
         SensorSpec(
             name="baro",

@@ -66,7 +66,7 @@ def test_whitening_matrices_whiten_the_stated_covariance():
 @pytest.mark.parametrize("gaps", [False, True])
 def test_fit_equals_direct_gls_and_its_covariance(gaps):
     log = _log(3, gaps=gaps)
-    res = fit(TRUE, FitRecord(log, Y0), FREE, reestimate_noise=False)
+    res = fit(TRUE, FitRecord(log, Y0), FREE, reestimate_noise=False, decrement_tol=0)
     assert res.converged, res.message
     x = log["x"].values[:, 0]
     m = np.isfinite(x)

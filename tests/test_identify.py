@@ -89,7 +89,14 @@ FREE = ["c0", "c1", "y0[0]", "y0.v"]
 @pytest.fixture(scope="module")
 def base_fit():
     start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
-    return fit(start, FitRecord(_log(0), Y0 * 0.7), FREE, reestimate_noise=False)
+    # decrement_tol=0: iterate to the exact optimum (the tests compare digits)
+    return fit(
+        start,
+        FitRecord(_log(0), Y0 * 0.7),
+        FREE,
+        reestimate_noise=False,
+        decrement_tol=0.0,
+    )
 
 
 def _exact_design():
@@ -116,6 +123,24 @@ def test_recovery_and_exact_crb(base_fit):
     np.testing.assert_allclose(res.uncertainty.covariance, cov_exact, rtol=1e-5)
     # The residual Jacobian is minus the design matrix.
     np.testing.assert_allclose(res.jacobian, -D, rtol=1e-6, atol=1e-8)
+
+
+def test_statistical_convergence_test_stops_within_its_fraction_of_a_std(base_fit):
+    # The default decrement test (1e-3) stops once the remaining Gauss-Newton step is
+    # below sqrt(2e-3) = 0.045 standard errors; a looser one proportionally earlier.
+    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
+    for tol, bound in [(1e-3, 0.045), (0.5, 1.0)]:
+        res = fit(
+            start,
+            FitRecord(_log(0), Y0 * 0.7),
+            FREE,
+            reestimate_noise=False,
+            decrement_tol=tol,
+        )
+        assert res.converged, res.message
+        se = res.uncertainty.std
+        dist = np.abs(res.values - base_fit.values) / se
+        assert np.all(dist <= bound), (tol, dist)
 
 
 def test_jacobian_matches_central_differences(base_fit):
@@ -301,6 +326,7 @@ def test_growing_horizon_continuation_reaches_the_same_optimum(base_fit):
         FREE,
         reestimate_noise=False,
         horizons=[1.5, 3.0],
+        decrement_tol=0.0,
     )
     assert res.converged, res.message
     events = [h for h in res.history if h.get("event") == "horizon"]
