@@ -172,6 +172,12 @@ from ._virtual import (
 
 # fitting
 # isort: split
+from ._equation_error import (
+    canopy_states_from_log,
+    equation_error_values,
+    linear_parameters,
+    savgol,
+)
 from ._identify import (
     FitError,
     FitRecord,

@@ -59,6 +59,21 @@ def _build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--free", nargs="+", default=None, help="names of free parameters")
     fi.add_argument("--map", default=None, help="channel map (TOML) for the CSV")
     fi.add_argument("--out", default=None, help="output folder")
+    fi.add_argument(
+        "--start",
+        choices=("given", "equation-error"),
+        default=None,
+        help="start values: the system file's (default) or an equation-error "
+        "estimate of the aerodynamic weights (needs an attitude channel)",
+    )
+    fi.add_argument(
+        "--horizons",
+        type=float,
+        nargs="+",
+        default=None,
+        help="growing-horizon continuation: fit the record up to these times (s) "
+        "first (unstable systems, poor starts)",
+    )
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
 

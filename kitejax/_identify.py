@@ -448,9 +448,10 @@ class _Problem(eqx.Module):
 
 
 # Finite-difference Jacobians (for comparison with the exact forward-mode ones): a
-# custom_jvp whose tangent rule is a central difference along the tangent direction.
-# jax.linearize / vmap over basis vectors then gives the usual 2p-evaluation
-# central-difference Jacobian inside the same optimistix solver.
+# custom_jvp whose tangent rule computes the whole central-difference Jacobian from the
+# primal point (2p residual evaluations, vmapped) and applies it to the tangent. The
+# tangent map is then linear, so optimistix's linearisation evaluates the differences
+# once per step, exactly like a classical finite-difference Levenberg-Marquardt.
 def _fd_wrap(fn, h: float):
     @jax.custom_jvp
     def f(theta, weights):
@@ -461,8 +462,11 @@ def _fd_wrap(fn, h: float):
         theta, weights = primals
         dtheta, _ = tangents
         y = fn(theta, weights)
-        dy = (fn(theta + h * dtheta, weights) - fn(theta - h * dtheta, weights)) / (2 * h)
-        return y, dy
+        steps = h * jnp.eye(theta.shape[0], dtype=theta.dtype)
+        plus = jax.vmap(lambda e: fn(theta + e, weights))(steps)
+        minus = jax.vmap(lambda e: fn(theta - e, weights))(steps)
+        J = ((plus - minus) / (2 * h)).T  # (residuals, parameters)
+        return y, J @ dtheta
 
     return f
 

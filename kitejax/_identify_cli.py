@@ -1,4 +1,5 @@
-"""`kitejax fit LOG --system FILE [--free NAMES...] [--map MAP.toml] [--out DIR]`.
+"""`kitejax fit LOG --system FILE [--free NAMES...] [--map MAP.toml] [--out DIR]
+[--start given|equation-error] [--horizons T...]`.
 
 Defaults that work:
 
@@ -24,6 +25,8 @@ method = "lm"              # "lm", "gn" or "adam"
 max_steps = 60             # solver steps per outer iteration
 outer_iterations = 4       # noise re-estimation rounds
 segments = 1               # multiple-shooting segments
+start = "given"            # or "equation-error" (aerodynamic weights; needs attitude)
+horizons = [10.0, 30.0]    # optional growing-horizon continuation (s)
 t0 = 0.0                   # optional span (s)
 t1 = 60.0
 channels = ["gnss_pos", "gyro"]   # optional subset of the log's channels
@@ -73,6 +76,12 @@ def read_fit_table(doc: TomlDoc, n_states: int) -> dict:
     out["max_steps"] = sec.get_int("max_steps", 60, minimum=0)
     out["outer_iterations"] = sec.get_int("outer_iterations", 4, minimum=1)
     out["segments"] = sec.get_int("segments", 1, minimum=1)
+    out["start"] = sec.get_str("start", "given", choices=("given", "equation-error"))
+    if "horizons" in sec:
+        hz = sec.get_floats("horizons")
+        if not hz or not all(h > 0 for h in hz):
+            raise sec.error(f"expected positive times (s), got {hz!r}", "horizons")
+        out["horizons"] = list(hz)
     out["t0"] = sec.get_float("t0", None)
     out["t1"] = sec.get_float("t1", None)
     if out["t0"] is not None and out["t1"] is not None and not out["t1"] > out["t0"]:
@@ -265,6 +274,8 @@ def fit_command(args: argparse.Namespace) -> int:
         method=table.get("method", "lm"),
         max_steps=table.get("max_steps", 60),
         outer_iterations=table.get("outer_iterations", 4),
+        start=getattr(args, "start", None) or table.get("start", "given"),
+        horizons=getattr(args, "horizons", None) or table.get("horizons"),
         progress=None if quiet else True,
     )
     out = args.out

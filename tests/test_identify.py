@@ -169,6 +169,22 @@ def test_jacobian_matches_central_differences(base_fit):
     np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-6 * np.abs(J).max())
 
 
+def test_finite_difference_jacobian_fit_matches_the_exact_one(base_fit):
+    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
+    res = fit(
+        start,
+        FitRecord(_log(0), Y0 * 0.7),
+        FREE,
+        reestimate_noise=False,
+        jac="fd",
+        decrement_tol=0.0,
+    )
+    assert res.converged, res.message
+    np.testing.assert_allclose(res.values, base_fit.values, rtol=1e-6, atol=1e-8)
+    # central differences of the (linear-in-parameters) outputs: exact to round-off
+    np.testing.assert_allclose(res.jacobian, base_fit.jacobian, rtol=1e-5, atol=1e-6)
+
+
 def test_monte_carlo_scatter_matches_crb():
     start = TRUE
     est = []
