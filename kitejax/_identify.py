@@ -449,7 +449,7 @@ class _Problem(eqx.Module):
 
 # Finite-difference Jacobians (for comparison with the exact forward-mode ones): a
 # custom_jvp whose tangent rule computes the whole central-difference Jacobian from the
-# primal point (2p residual evaluations, vmapped) and applies it to the tangent. The
+# primal point (2p residual evaluations) and applies it to the tangent. The
 # tangent map is then linear, so optimistix's linearisation evaluates the differences
 # once per step, exactly like a classical finite-difference Levenberg-Marquardt.
 def _fd_wrap(fn, h: float):
@@ -462,10 +462,14 @@ def _fd_wrap(fn, h: float):
         theta, weights = primals
         dtheta, _ = tangents
         y = fn(theta, weights)
+        # the 2p perturbed points one after another (lax.map), as classical finite
+        # differences do: a vmapped batch of adaptive solves would run every member
+        # for the slowest one's steps
         steps = h * jnp.eye(theta.shape[0], dtype=theta.dtype)
-        plus = jax.vmap(lambda e: fn(theta + e, weights))(steps)
-        minus = jax.vmap(lambda e: fn(theta - e, weights))(steps)
-        J = ((plus - minus) / (2 * h)).T  # (residuals, parameters)
+        pts = jnp.concatenate([theta[None, :] + steps, theta[None, :] - steps])
+        vals = jax.lax.map(lambda th: fn(th, weights), pts)
+        p = theta.shape[0]
+        J = ((vals[:p] - vals[p:]) / (2 * h)).T  # (residuals, parameters)
         return y, J @ dtheta
 
     return f

@@ -68,11 +68,15 @@ def test_savgol_is_exact_on_quadratics_and_smooths_noise():
 def test_reconstructed_states_match_the_simulation(drop):
     system, y0, controls, log, _ = drop
     ts, ys, yd = canopy_states_from_log(system, log, t0=0.0, t1=T1)
-    sol = kj.simulate(system, y0, 0.0, T1, ts=ts, controls=controls, rtol=1e-9, atol=1e-11)
+    sol = kj.simulate(
+        system, y0, 0.0, T1, ts=ts, controls=controls, rtol=1e-9, atol=1e-11
+    )
     yt = np.asarray(sol.ys)
     f = np.asarray(jax.vmap(lambda t, y: system.vector_field(t, y, controls))(ts, yt))
     R = np.asarray(jax.vmap(quat_to_dcm)(ys[:, 3:7]))
-    Rt = np.asarray(jax.vmap(quat_to_dcm)(yt[:, 3:7] / np.linalg.norm(yt[:, 3:7], axis=1)[:, None]))
+    Rt = np.asarray(
+        jax.vmap(quat_to_dcm)(yt[:, 3:7] / np.linalg.norm(yt[:, 3:7], axis=1)[:, None])
+    )
     ang = np.degrees(np.arccos(np.clip((np.einsum("nij,nij->n", R, Rt) - 1) / 2, -1, 1)))
     rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=0))  # noqa: E731
     # AHRS: 1 deg / 0.3 deg white + Gauss-Markov per angle, at pitch ~ -70 deg

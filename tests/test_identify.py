@@ -86,17 +86,15 @@ def _log(seed=0, gaps=False, sigma=SIG, t=T):
 FREE = ["c0", "c1", "y0[0]", "y0.v"]
 
 
+def _fit_from_poor_start(**kw):
+    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
+    return fit(start, FitRecord(_log(0), Y0 * 0.7), FREE, reestimate_noise=False, **kw)
+
+
 @pytest.fixture(scope="module")
 def base_fit():
-    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
     # decrement_tol=0: iterate to the exact optimum (the tests compare digits)
-    return fit(
-        start,
-        FitRecord(_log(0), Y0 * 0.7),
-        FREE,
-        reestimate_noise=False,
-        decrement_tol=0.0,
-    )
+    return _fit_from_poor_start(decrement_tol=0.0)
 
 
 def _exact_design():
@@ -128,15 +126,8 @@ def test_recovery_and_exact_crb(base_fit):
 def test_statistical_convergence_test_stops_within_its_fraction_of_a_std(base_fit):
     # The default decrement test (1e-3) stops once the remaining Gauss-Newton step is
     # below sqrt(2e-3) = 0.045 standard errors; a looser one proportionally earlier.
-    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
     for tol, bound in [(1e-3, 0.045), (0.5, 1.0)]:
-        res = fit(
-            start,
-            FitRecord(_log(0), Y0 * 0.7),
-            FREE,
-            reestimate_noise=False,
-            decrement_tol=tol,
-        )
+        res = _fit_from_poor_start(decrement_tol=tol)
         assert res.converged, res.message
         se = res.uncertainty.std
         dist = np.abs(res.values - base_fit.values) / se
@@ -170,15 +161,7 @@ def test_jacobian_matches_central_differences(base_fit):
 
 
 def test_finite_difference_jacobian_fit_matches_the_exact_one(base_fit):
-    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
-    res = fit(
-        start,
-        FitRecord(_log(0), Y0 * 0.7),
-        FREE,
-        reestimate_noise=False,
-        jac="fd",
-        decrement_tol=0.0,
-    )
+    res = _fit_from_poor_start(jac="fd", decrement_tol=0.0)
     assert res.converged, res.message
     np.testing.assert_allclose(res.values, base_fit.values, rtol=1e-6, atol=1e-8)
     # central differences of the (linear-in-parameters) outputs: exact to round-off
@@ -335,15 +318,7 @@ def test_profile_likelihood_matches_crb_on_linear_model(base_fit):
 def test_growing_horizon_continuation_reaches_the_same_optimum(base_fit):
     # Fitting the first 1.5 s, then 3 s, then the whole record shares the compilation
     # of the full problem (shapes unchanged) and ends at the same optimum.
-    start = TRUE.with_parameters(["c0", "c1"], jnp.array([1.3, -0.14]))
-    res = fit(
-        start,
-        FitRecord(_log(0), Y0 * 0.7),
-        FREE,
-        reestimate_noise=False,
-        horizons=[1.5, 3.0],
-        decrement_tol=0.0,
-    )
+    res = _fit_from_poor_start(horizons=[1.5, 3.0], decrement_tol=0.0)
     assert res.converged, res.message
     events = [h for h in res.history if h.get("event") == "horizon"]
     assert [e["horizon"] for e in events] == [1.5, 3.0]
