@@ -17,6 +17,7 @@ Writes experiments/out/fit_recovery/ (printed).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -160,10 +161,26 @@ def calibration_figure(path, names, est, std_c, std_p):
     plt.close(fig)
 
 
+def noise_model(log, white: bool):
+    """The log as loaded (stated noise models: GLS), or with white-noise weighting."""
+    if not white:
+        return log
+    chans = {
+        c.name: dataclasses.replace(c, markov_sigma=None, markov_tau=None) for c in log
+    }
+    return dataclasses.replace(log, channels=chans)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--calibration", type=int, default=50)
     ap.add_argument("--skip-fd", action="store_true")
+    ap.add_argument(
+        "--white",
+        action="store_true",
+        help="ignore the channels' stated Gauss-Markov noise (white-noise weighting, "
+        "for comparison with the generalised least squares default)",
+    )
     ap.add_argument("--out", default=OUT)
     ap.add_argument(
         "--start-at-truth",
@@ -186,7 +203,7 @@ def main() -> int:
     with open(os.path.join(DATA, "truth.json")) as f:
         truth = json.load(f)
     system_true = load_system(os.path.join(DATA, "system.toml"))
-    log = load_log(DATA)
+    log = noise_model(load_log(DATA), args.white)
     y0_true = np.array(truth["y0"])
     free = choose_free(system_true, truth)
     print(f"{len(free)} free parameters: {free}")
@@ -280,7 +297,7 @@ def main() -> int:
         for s in range(args.calibration):
             folder = os.path.join(OUT, "realisations", f"seed{1000 + s}")
             regenerate(1000 + s, folder)
-            lg = load_log(folder)
+            lg = noise_model(load_log(folder), args.white)
             tr = json.load(open(os.path.join(folder, "truth.json")))
             r0 = FitRecord(
                 lg,
