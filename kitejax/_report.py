@@ -188,13 +188,23 @@ def format_table(result) -> str:
 
 
 def _series(result, k):
-    """(label, t, z, y, e, unit) per channel component of record k."""
+    """(label, t, z, y, e, unit, e_white) per channel component of record k; `e_white`
+    is the residual as the fit weighs it (whitened where the channel states a
+    Gauss-Markov noise part), or None."""
     out = []
     rec = result.records[k]
+    wr = result.extra.get("weighted_residual")
+    rows = {(kk, c): (off, N, d) for kk, c, off, N, d in result.residual_layout}
     for c in result.channel_names[k]:
         ch = rec.log[c]
         y = result.predictions[k][c]
         e = result.residuals[k][c]
+        ew = None
+        if wr is not None and getattr(ch, "markov_sigma", None) is not None:
+            off, N, d = rows[(k, c)]
+            ew = np.where(
+                ch.valid, np.asarray(wr)[off : off + N * d].reshape(N, d), np.nan
+            )
         for j in range(ch.dim):
             out.append(
                 (
@@ -204,6 +214,7 @@ def _series(result, k):
                     y[:, j],
                     e[:, j],
                     ch.units[j],
+                    None if ew is None else ew[:, j],
                 )
             )
     return out
@@ -221,7 +232,7 @@ def _figure_series(result, k, what: str):
     ser = _series(result, k)
     rows, cols = _grid(len(ser))
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.3 * rows), squeeze=False)
-    for ax, (label, t, z, y, e, unit) in zip(axes.flat, ser, strict=False):
+    for ax, (label, t, z, y, e, unit, ew) in zip(axes.flat, ser, strict=False):
         if what == "fit":
             ax.plot(t, z, ".", ms=1.5, color="0.55", label="measured")
             ax.plot(t, y, "-", lw=1.0, color="C0", label="simulated")
@@ -229,6 +240,9 @@ def _figure_series(result, k, what: str):
             ax.plot(t, e, ".", ms=1.5, color="C3")
             ax.axhline(0.0, color="k", lw=0.6)
         else:
+            if ew is not None:  # GLS channel: the whitened residual is the white one
+                e = ew
+                label = label + " (whitened)"
             ok = np.isfinite(e)
             ee = np.where(ok, e, 0.0)
             n = int(ok.sum())

@@ -3,6 +3,8 @@ a channel by its full noise covariance (generalised least squares). Checked agai
 direct numpy GLS solve (dense covariance, no Cholesky), on gaps, by a Monte Carlo of
 the estimator's scatter against its bound, and through the channel map."""
 
+import os
+
 import numpy as np
 import pytest
 from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
@@ -163,3 +165,20 @@ def test_channel_map_keys_and_errors():
         )
     with pytest.raises(ValueError, match="needs the white-noise sigma"):
         Channel("c", "output:c", T, np.zeros((81, 1)), markov_sigma=[0.1], markov_tau=1.0)
+
+
+def test_report_shows_the_whitened_residuals_of_a_gls_channel(tmp_path):
+    from kitejax._report import _series, write_report
+
+    res = fit(TRUE, FitRecord(_log(7), Y0), FREE, reestimate_noise=False)
+    (label, t, z, y, e, unit, ew) = _series(res, 0)[0]
+    assert ew is not None
+
+    # the raw residual of a Gauss-Markov channel is correlated, the whitened one not
+    def r1(x):
+        x = x - x.mean()
+        return float(x[1:] @ x[:-1] / (x @ x))
+
+    assert r1(e) > 0.25 and abs(r1(ew)) < 0.25
+    paths = write_report(res, tmp_path / "rep")
+    assert os.path.exists(paths["autocorr"])
