@@ -119,6 +119,8 @@ def test_cli_bad_fit_tables(tmp_path, capsys):
         ('[fit]\nfree = ["C_T"]\n[fit.priors]\n"m_ay" = [1.0, 0.1]\n', "not free"),
         ('[fit]\nfree = ["C_Q"]\n', "unknown free parameter 'C_Q'"),
         ('[fit]\nfree = ["C_T"]\nmethod = "newton"\n', "must be one of"),
+        ('[fit]\nfree = ["C_T"]\nstart = "guess"\n', "must be one of"),
+        ('[fit]\nfree = ["C_T"]\nhorizons = [-1.0]\n', "expected positive times"),
     ]
     for i, (table, msg) in enumerate(cases):
         d = tmp_path / f"c{i}"
@@ -137,3 +139,23 @@ def test_cli_bad_fit_tables(tmp_path, capsys):
     shutil.copy(os.path.join(PLANAR, "log.csv"), lone)
     code = main(["fit", str(lone), "--system", sysfile, "--quiet"])
     assert code == 2 and "no channel map" in capsys.readouterr().err
+
+
+def test_cli_equation_error_start_needs_attitude(capsys):
+    canopy = os.path.join(os.path.dirname(PLANAR), "canopy_drop_60s")
+    code = main(
+        [
+            "fit",
+            canopy,
+            "--system",
+            os.path.join(canopy, "system.toml"),
+            "--free",
+            "C_x[const]",
+            "--start",
+            "equation-error",
+            "--quiet",
+            "--no-plot",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "lacks channels on the canopy for attitude" in err, err
