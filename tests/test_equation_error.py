@@ -52,6 +52,21 @@ def aero_names(system, truth):
     ]
 
 
+def poor_start(drop):
+    """(system, aero weight names, their truth, a start 50 % off, the record)."""
+    system, y0, controls, log, truth = drop
+    names = aero_names(system, truth)
+    true = np.array([truth["parameters"][n] for n in names])
+    start = system.with_parameters(names, true * 1.5)
+    return (
+        system,
+        names,
+        true,
+        start,
+        FitRecord(log, y0, t0=0.0, t1=T1, controls=controls),
+    )
+
+
 def test_savgol_is_exact_on_quadratics_and_smooths_noise():
     t = np.arange(0.0, 3.0, 0.01)
     x = np.stack([1.0 - 2.0 * t + 0.5 * t**2, 3.0 * t], axis=1)
@@ -101,11 +116,7 @@ def test_linear_parameter_detection(drop):
 
 
 def test_equation_error_estimates_from_a_poor_start(drop):
-    system, y0, controls, log, truth = drop
-    names = aero_names(system, truth)
-    true = np.array([truth["parameters"][n] for n in names])
-    start = system.with_parameters(names, true * 1.5)
-    rec = FitRecord(log, y0, t0=0.0, t1=T1, controls=controls)
+    system, names, true, start, rec = poor_start(drop)
     ee = equation_error_values(start, [rec], names + ["lambda_11"])
     assert set(ee) == set(names)  # lambda_11 is not linear: keeps its start
     est = np.array([ee[n] for n in names])
@@ -132,11 +143,7 @@ def test_missing_attitude_is_a_clear_error(drop):
 
 @pytest.mark.slow
 def test_fit_from_the_equation_error_start_recovers_the_truth(drop):
-    system, y0, controls, log, truth = drop
-    names = aero_names(system, truth)
-    true = np.array([truth["parameters"][n] for n in names])
-    start = system.with_parameters(names, true * 1.5)
-    rec = FitRecord(log, y0, t0=0.0, t1=T1, controls=controls)
+    system, names, true, start, rec = poor_start(drop)
     free = names + ["gyro.bias[0]", "gyro.bias[1]", "gyro.bias[2]"]
     # The weakly excited side-force weights of the start are poor, and this canopy
     # is spirally unstable: the 45 s simulation from the start alone diverges, so the
