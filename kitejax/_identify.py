@@ -298,8 +298,8 @@ class _ChannelData(eqx.Module):
     t: Array  # (N,) model times (s)
     z: Array  # (N, d) data with NaN replaced by 0
     mask: Array  # (N, d) 1.0 present, 0.0 gap or padding
-    # (d, N, N) lower-triangular whitening matrices for a stated coloured noise
-    # (Channel.markov_sigma), or None (white noise).
+    # Innovation-form whitening of a stated coloured noise (Channel.markov_sigma):
+    # (3, N, d) coefficients (phi, gain, 1/sqrt(S)) of `_whiten`, or None (white).
     white: Array | None = None
 
 
@@ -430,7 +430,7 @@ class _Problem(eqx.Module):
                 # Gaps: zero weight (jnp.where keeps NaN predictions there harmless).
                 r = jnp.where(cd.mask > 0, raw, 0.0)
                 if cd.white is not None:  # stated coloured noise: GLS whitening
-                    r = jnp.einsum("jab,bj->aj", cd.white, r)
+                    r = _whiten(cd.white, r)
                     r = jnp.where(cd.mask > 0, r, 0.0)
                 parts.append((r * wc[None, :]).reshape(-1))
             if cont.shape[0]:
@@ -523,32 +523,53 @@ def _bucket(n: int) -> int:
 
 
 def _whitening(ch, t: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
-    """(d, N, N) whitening matrices `W_j = chol(R_j)^{-1}` of a channel with a stated
-    Gauss-Markov noise part, or None.
+    """Whitening coefficients of a channel with a stated Gauss-Markov noise part, or
+    None: (3, N, d) arrays `(phi, gain, 1/sqrt(S))` of [`_whiten`][].
 
     Component j's noise covariance is `sigma_j^2 R_j` with `R_j = I + (s_j/sigma_j)^2
     exp(-|t_a - t_b| / tau)` (white `sigma`, Gauss-Markov `markov_sigma` = s, `markov_tau`
-    = tau), restricted to the present samples (gap and padding rows are decoupled unit
-    rows, so their zero residuals stay zero). `W_j r_j / sigma_j` is then white with
-    unit variance: the generalised least-squares weighting. Rows are in time order, so
-    `W_j` is lower triangular and the whitened residual up to any time depends only on
-    the data up to that time (horizon windows stay consistent)."""
+    = tau), restricted to the present samples. Its whitening `L_j^{-1} r` (`L_j` the
+    Cholesky factor, rows in time order) is the innovation sequence of the scalar
+    Kalman filter of that state-space noise model, `nu_k / sqrt(S_k)`: O(N) time and
+    memory instead of an N x N factor, and the whitened residual up to any time depends
+    only on the data up to that time (horizon windows stay consistent). The gains and
+    innovation variances depend only on the times and the gaps, so they are computed
+    here once; gap and padding rows get no update and a zero output."""
     ms = getattr(ch, "markov_sigma", None)
     if ms is None or not np.any(np.asarray(ms) > 0):
         return None
-    d = mask.shape[1]
-    N = t.shape[0]
-    E = np.exp(-np.abs(t[:, None] - t[None, :]) / float(ch.markov_tau))
-    out = np.empty((d, N, N))
-    eye = np.eye(N)
-    for j in range(d):
-        m = mask[:, j]
-        ratio2 = (float(ms[j]) / float(ch.sigma[j])) ** 2
-        R = eye + ratio2 * E * m[:, None] * m[None, :]
-        Lc = np.linalg.cholesky(R)
-        out[j] = np.linalg.solve(Lc, eye)
-        out[j][np.triu_indices(N, 1)] = 0.0
-    return out
+    N, d = mask.shape
+    q = (np.asarray(ms, float) / np.asarray(ch.sigma, float)) ** 2  # (d,) GM variance
+    dt = np.diff(t, append=t[-1])
+    phi_k = np.exp(-np.maximum(dt, 0.0) / float(ch.markov_tau))  # k -> k + 1
+    phi = np.empty((N, d))
+    gain = np.empty((N, d))
+    isq = np.empty((N, d))
+    P = q.copy()  # prior variance of the Gauss-Markov state (stationary start)
+    for k in range(N):
+        m = mask[k] > 0
+        S = P + 1.0
+        K = np.where(m, P / S, 0.0)
+        isq[k] = np.where(m, 1.0 / np.sqrt(S), 0.0)
+        gain[k] = K
+        phi[k] = phi_k[k]
+        P_post = P * (1.0 - K)
+        P = phi_k[k] ** 2 * P_post + q * (1.0 - phi_k[k] ** 2)
+    return np.stack([phi, gain, isq])
+
+
+def _whiten(white, r):
+    """Whitened residuals (N, d) from raw ones (zero at gaps), a `lax.scan` of the
+    innovation recursion `nu_k = r_k - x_k`, `x_{k+1} = phi_k (x_k + K_k nu_k)`."""
+    phi, gain, isq = white[0], white[1], white[2]
+
+    def step(x, inp):
+        rk, ph, K, s = inp
+        nu = rk - x
+        return ph * (x + K * nu), nu * s
+
+    _, e = jax.lax.scan(step, jnp.zeros(r.shape[1], r.dtype), (r, phi, gain, isq))
+    return e
 
 
 def _whiten_np(cd: _ChannelData, raw: np.ndarray) -> np.ndarray:
@@ -556,7 +577,7 @@ def _whiten_np(cd: _ChannelData, raw: np.ndarray) -> np.ndarray:
     raw = np.where(np.isfinite(raw), raw, 0.0)
     if cd.white is None:
         return raw
-    return np.einsum("jab,bj->aj", np.asarray(cd.white), raw)
+    return np.asarray(_whiten(jnp.asarray(cd.white), jnp.asarray(raw)))
 
 
 def _build_record_data(

@@ -11,7 +11,7 @@ from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test sy
 
 from kitejax._channel_map import ConfigError, channel_map_from_text, read_csv_text
 from kitejax._flightlog import Channel, FlightLog
-from kitejax._identify import FitRecord, _bucket, _whitening, fit
+from kitejax._identify import FitRecord, _bucket, _whiten, _whitening, fit
 
 T = np.linspace(0.0, 4.0, 81)
 SW, SM, TAU = 0.05, 0.08, 1.5  # white, Gauss-Markov sigma, correlation time (s)
@@ -42,7 +42,7 @@ def _design(t):
     return A[:, [2, 3, 0, 1]]  # order of FREE: c0, c1, y0[0], y0.v
 
 
-def test_whitening_matrices_whiten_the_stated_covariance():
+def test_innovation_whitening_whitens_the_stated_covariance():
     t = np.sort(np.random.default_rng(0).uniform(0, 10, 70))
     mask = np.ones((70, 1))
     mask[10:14] = 0.0
@@ -55,7 +55,10 @@ def test_whitening_matrices_whiten_the_stated_covariance():
         markov_sigma=[SM],
         markov_tau=TAU,
     )
-    W = _whitening(ch, t, mask)[0]
+    white = _whitening(ch, t, mask)
+    # the whitening is linear: its matrix column by column (unit residual vectors)
+    W = np.stack([np.asarray(_whiten(white, e[:, None]))[:, 0] for e in np.eye(70)], 1)
+    W = W * mask  # gap rows: zero output (the fit masks them)
     assert np.allclose(W, np.tril(W))
     m = mask[:, 0] > 0
     C = _cov(t, m) / SW**2
