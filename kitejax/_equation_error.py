@@ -10,7 +10,8 @@ reconstruction for a [`CanopyPayload`][kitejax.CanopyPayload] log:
 - time grid: the gyro's samples in `[t0, t1]`;
 - angular rate `omega` and its derivative: the gyro (sensor axes -> body, bias and
   scale of its measurement model removed), smoothed and differentiated by a local
-  quadratic (Savitzky-Golay) fit over `smooth` seconds;
+  quadratic (Savitzky-Golay) fit over `smooth_rate` seconds (attitude, velocity and
+  specific force are smoothed over `smooth`);
 - attitude `q`: the attitude channel (quaternion, 3-2-1 Euler or the seed's angles),
   interpolated;
 - velocity `v` (of the reference point O over the ground, body axes): GNSS velocity
@@ -73,10 +74,13 @@ def savgol(t: np.ndarray, x: np.ndarray, width: float) -> tuple[np.ndarray, np.n
         xs[m : N - m, j] = val
         dx[m : N - m, j] = der
         # ends: one fit over the first / last 2m+1 samples, evaluated at each point
-        for sl, rng in ((slice(0, 2 * m + 1), range(m)), (slice(N - 2 * m - 1, N), None)):
+        ends = (
+            (slice(0, 2 * m + 1), np.arange(m)),
+            (slice(N - 2 * m - 1, N), np.arange(N - m, N)),
+        )
+        for sl, idx in ends:
             seg_t = t[sl]
             coef = np.polyfit(seg_t - seg_t[m], col[sl], 2)
-            idx = np.arange(m) if rng is not None else np.arange(N - m, N)
             tt = t[idx] - seg_t[m]
             xs[idx, j] = np.polyval(coef, tt)
             dx[idx, j] = np.polyval(np.polyder(coef), tt)
