@@ -31,10 +31,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import kitejax  # noqa: E402
-from kitejax._atmosphere import ISA  # noqa: E402
-from kitejax._identify import FitRecord, ParameterSpec, fit  # noqa: E402
-from kitejax._log_presets import telemega_log  # noqa: E402
-from kitejax._report import format_table, write_report  # noqa: E402
+from kitejax.identify._fit import FitRecord, ParameterSpec, fit  # noqa: E402
+from kitejax.identify._report import format_table, write_report  # noqa: E402
+from kitejax.logs._log_presets import telemega_log  # noqa: E402
+from kitejax.physics._atmosphere import ISA  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CSV = os.path.join(

@@ -7,14 +7,14 @@ fits lose accuracy in it.
 """
 
 from ._atomic import atomic_savefig, atomic_write_text
-from ._simulate import Trajectory, simulate
-from ._system import AbstractSystem, ParamRef
-from ._system_file import load_system
 from ._toml import ConfigError, load_toml
+from .analysis._simulate import Trajectory, simulate
+from .config._system_file import load_system
+from .systems._base import AbstractSystem, ParamRef
 
 # --- planar parachute-load system (1964 report) ---
 # isort: split
-from ._geometry import (
+from .physics._geometry import (
     OZ_PER_SQYD_IN_KG_PER_M2,
     CanopyGeometry,
     apparent_mass,
@@ -25,8 +25,8 @@ from ._geometry import (
     enclosed_air_mass,
     ribless_guide_surface,
 )
-from ._planar import PLANAR_PARAMETER_NAMES, PlanarParachuteLoad
-from ._planar_stability import (
+from .systems._planar import PLANAR_PARAMETER_NAMES, PlanarParachuteLoad
+from .systems._planar_stability import (
     Equilibrium,
     ModalResponse,
     RouthCriteria,
@@ -47,7 +47,7 @@ from ._planar_stability import (
 # --- 6-DOF canopies ---
 # frames, environment, aerodynamics
 # isort: split
-from ._aero import (
+from .physics._aero import (
     AbstractCanopyAero,
     AbstractLinearCanopyAero,
     AxisymmetricAero,
@@ -62,14 +62,19 @@ from ._aero import (
     smooth_sideslip,
     total_angle_of_attack,
 )
-from ._atmosphere import (
+from .physics._atmosphere import (
     ISA,
     AbstractAtmosphere,
     AbstractThermodynamicAtmosphere,
     ConstantDensity,
 )
-from ._controls import AbstractControl, ConstantControl, ControlSchedule, NoControl
-from ._frames import (
+from .physics._controls import (
+    AbstractControl,
+    ConstantControl,
+    ControlSchedule,
+    NoControl,
+)
+from .physics._frames import (
     dcm_to_euler321,
     dcm_to_quat,
     dcm_to_seed_angles,
@@ -89,7 +94,7 @@ from ._frames import (
     seed_angles_to_dcm,
     skew,
 )
-from ._wind import (
+from .physics._wind import (
     AbstractWind,
     ConstantWind,
     LogWind,
@@ -101,17 +106,9 @@ from ._wind import (
 
 # bodies, systems, trim
 # isort: split
-from ._bodies import (
-    LAMBDA_NAMES,
-    ApparentMass,
-    MassProperties,
-    kirchhoff_accelerations,
-    rigid_mass_matrix,
-)
-from ._canopy import CanopyPayload, canopy_initial_state
-from ._ensemble import batch_parameters, simulate_ensemble
-from ._linearise import Equilibrium as SystemEquilibrium
-from ._linearise import (
+from .analysis._ensemble import batch_parameters, simulate_ensemble
+from .analysis._linearise import Equilibrium as SystemEquilibrium
+from .analysis._linearise import (
     Linearisation,
     Mode,
     StateLayout,
@@ -120,34 +117,26 @@ from ._linearise import (
     state_layout,
     trim,
 )
-from ._linearise import linearise as linearise_system
-from ._payload import (
+from .analysis._linearise import linearise as linearise_system
+from .physics._bodies import (
+    LAMBDA_NAMES,
+    ApparentMass,
+    MassProperties,
+    kirchhoff_accelerations,
+    rigid_mass_matrix,
+)
+from .physics._payload import (
     compose_mass_properties,
     point_mass,
     point_mass_inertia,
     rigid_payload,
 )
+from .systems._canopy import CanopyPayload, canopy_initial_state
 
 # --- identification ---
 # data and measurement
 # isort: split
-from ._channel_map import (
-    UNITS,
-    ChannelMap,
-    lla_to_ned,
-    load_channel_map,
-    load_log,
-    read_csv_log,
-)
-from ._flightlog import KINDS, Channel, FlightLog, SensorPlacement
-from ._log_presets import (
-    kitepower_log,
-    kitepower_map_text,
-    telemega_log,
-    telemega_map_text,
-    write_preset_map,
-)
-from ._measurement import (
+from .identify._measurement import (
     AbstractMeasurement,
     AccelerationNED,
     AngularRate,
@@ -161,7 +150,7 @@ from ._measurement import (
     StaticPressure,
     measurement_for,
 )
-from ._virtual import (
+from .identify._virtual import (
     SENSOR_PRESETS,
     SensorSpec,
     SensorSuite,
@@ -169,16 +158,32 @@ from ._virtual import (
     make_virtual_log,
     parse_sensors,
 )
+from .logs._channel_map import (
+    UNITS,
+    ChannelMap,
+    lla_to_ned,
+    load_channel_map,
+    load_log,
+    read_csv_log,
+)
+from .logs._flightlog import KINDS, Channel, FlightLog, SensorPlacement
+from .logs._log_presets import (
+    kitepower_log,
+    kitepower_map_text,
+    telemega_log,
+    telemega_map_text,
+    write_preset_map,
+)
 
 # fitting
 # isort: split
-from ._equation_error import (
+from .identify._equation_error import (
     canopy_states_from_log,
     equation_error_values,
     linear_parameters,
     savgol,
 )
-from ._identify import (
+from .identify._fit import (
     FitError,
     FitRecord,
     FitResult,
@@ -186,13 +191,13 @@ from ._identify import (
     equation_error_start,
     fit,
 )
-from ._report import channel_metrics, fit_summary, format_table, write_report
-from ._uncertainty import (
+from .identify._profile import profile_likelihood
+from .identify._report import channel_metrics, fit_summary, format_table, write_report
+from .identify._uncertainty import (
     Uncertainty,
     analyse,
     autocorrelation,
     coloured_middle,
-    profile_likelihood,
 )
 
 __version__ = "0.1.0"

@@ -1,0 +1,232 @@
+"""`kitejax stability|trim|simulate FILE` for system files of kind `canopy-payload`."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from ..analysis._linearise import linearise, mode_table, modes
+from ..analysis._linearise import trim as _trim
+from ..analysis._simulate import simulate as _simulate
+from ..config._canopy_io import load_case
+from ..physics._wind import NoWind
+
+__all__ = ["simulate", "simulate_command", "stability", "trim", "trim_command"]
+
+
+def _trim_summary(system, y, controls) -> dict:
+    out = system.outputs(0.0, y, controls)
+    vn = np.asarray(out["velocity_ned"])
+    w = np.asarray(out["wind_ned"])
+    va = vn - w
+    horiz = float(np.hypot(va[0], va[1]))
+    sink = float(va[2])
+    return {
+        "altitude_m": float(out["altitude"]),
+        "airspeed_m_s": float(out["airspeed"]),
+        "sink_rate_m_s": sink,
+        "horizontal_airspeed_m_s": horiz,
+        "glide_ratio": horiz / sink if sink > 0 else math.inf,
+        "alpha1_deg": math.degrees(float(out["alpha1"])),
+        "sideslip_deg": math.degrees(float(out["sideslip"])),
+        "seed_angles_deg": np.degrees(np.asarray(out["seed_angles"])).tolist(),
+        "euler321_deg": np.degrees(np.asarray(out["euler321"])).tolist(),
+        "v_body_m_s": np.asarray(out["v_body"]).tolist(),
+        "omega_body_rad_s": np.asarray(out["omega_body"]).tolist(),
+        "turn_rate_deg_s": math.degrees(
+            float(np.asarray(out["omega_body"]) @ np.asarray(_down_in_body(system, y)))
+        ),
+    }
+
+
+def _down_in_body(system, y):
+    from ..physics._frames import quat_to_dcm
+
+    q = y[3:7] / jnp.linalg.norm(y[3:7])
+    return quat_to_dcm(q).T @ jnp.array([0.0, 0.0, 1.0])
+
+
+def _still_air(system):
+    # Trim and modes are computed relative to still air: in uniform wind the motion
+    # relative to the air is the same (Galilean invariance, tested), and a wind
+    # gradient would make the "steady" state drift. The [wind] table is used by
+    # `simulate` only.
+    return eqx.tree_at(lambda s: s.wind, system, NoWind())
+
+
+def _do_trim(system, doc):
+    case = load_case(doc)
+    eq = _trim(system, case.trim_guess, controls=case.trim_controls)
+    if not bool(eq.success):
+        raise ValueError(
+            f"{doc.path}: no trim found from the [trim] guess (residual norm "
+            f"{float(eq.residual_norm):.3g}); give a better guess in [trim]"
+        )
+    return case, eq
+
+
+def trim_command(system, doc, args) -> int:
+    """Print the trim (steady glide or descent, still air) of the file's system."""
+    system = _still_air(system)
+    case, eq = _do_trim(system, doc)
+    summary = _trim_summary(system, eq.y, case.trim_controls)
+    summary["state"] = dict(
+        zip(system.state_names(), np.asarray(eq.y).tolist(), strict=True)
+    )
+    summary["residual_norm"] = float(eq.residual_norm)
+    if getattr(args, "json", False):
+        print(json.dumps({"system": case.name, "trim": summary}, indent=2))
+        return 0
+    print(f"trim of {case.name} (delta = {float(case.trim_controls.delta):g}, "
+          f"delta_delta = {float(case.trim_controls.delta_delta):g})")  # fmt: skip
+    for k, v in summary.items():
+        if k == "state":
+            continue
+        print(f"  {k:26s} {v}")
+    print("  state:")
+    for k, v in summary["state"].items():
+        print(f"    {k:12s} {v: .9g}")
+    return 0
+
+
+def stability(system, doc, args) -> int:
+    """Trim, linearise and print the modes of the file's system (still air)."""
+    system = _still_air(system)
+    case, eq = _do_trim(system, doc)
+    lin = linearise(system, eq.y, controls=case.trim_controls)
+    ms = modes(lin)
+    summary = _trim_summary(system, eq.y, case.trim_controls)
+    if getattr(args, "json", False):
+        out = {
+            "system": case.name,
+            "trim": summary,
+            "reduced_state": list(lin.names),
+            "modes": [
+                {
+                    "eigenvalue": [m.eigenvalue.real, m.eigenvalue.imag],
+                    "natural_frequency": m.natural_frequency,
+                    "damping_ratio": None if math.isnan(m.damping_ratio)
+                    else m.damping_ratio,
+                    "period": None if math.isinf(m.period) else m.period,
+                    "time_to_half": None if math.isinf(m.time_to_half)
+                    else m.time_to_half,
+                    "time_to_double": None if math.isinf(m.time_to_double)
+                    else m.time_to_double,
+                    "dominant": list(m.dominant),
+                }
+                for m in ms
+            ],
+            "stable": all(m.eigenvalue.real < 1e-9 for m in ms),
+        }  # fmt: skip
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"stability of {case.name}: trim at {summary['altitude_m']:.0f} m, airspeed "
+          f"{summary['airspeed_m_s']:.3f} m/s, sink {summary['sink_rate_m_s']:.3f} m/s, "
+          f"glide ratio {summary['glide_ratio']:.3f}, alpha1 "
+          f"{summary['alpha1_deg']:.2f} deg")  # fmt: skip
+    print(mode_table(ms))
+    unstable = [m for m in ms if m.eigenvalue.real > 1e-9]
+    print("all modes stable" if not unstable else f"{len(unstable)} unstable mode(s)")
+    return 0
+
+
+_CSV_KEYS = ("position_ned", "altitude", "velocity_ned", "euler321", "seed_angles",
+             "v_body", "omega_body", "alpha1", "sideslip", "airspeed",
+             "dynamic_pressure", "load_factor", "delta", "delta_delta")  # fmt: skip
+
+
+def simulate_command(system, doc, args) -> int:
+    """Simulate the file's `[initial]` state with its `[controls]`; write a CSV of
+    outputs, a JSON summary and (unless --no-plot) a figure."""
+    case = load_case(doc)
+    t1 = case.t1 if getattr(args, "t1", None) is None else float(args.t1)
+    if not t1 > 0:
+        raise ValueError(f"--t1 must be > 0, got {t1!r}")
+    out_dir = args.out or os.path.join("out", case.name)
+    files = [os.path.join(out_dir, n) for n in ("trajectory.csv", "summary.json",
+                                                "trajectory.png")]  # fmt: skip
+    check_not_input(files, [doc.path])
+    ts = jnp.linspace(0.0, t1, case.n_save)
+    jumps = None
+    if case.controls is not None:
+        jumps = case.controls.jump_times()
+    tr = _simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
+                  rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
+                  jump_ts=jumps)  # fmt: skip
+    if not bool(tr.success):
+        raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
+    out = tr.outputs(system, case.controls)
+    ok = np.asarray(tr.valid)
+    cols, data = ["t"], [np.asarray(tr.ts)[ok]]
+    for k in _CSV_KEYS:
+        v = np.asarray(out[k])[ok]
+        if v.ndim == 1:
+            cols.append(k)
+            data.append(v)
+        else:
+            for j in range(v.shape[1]):
+                cols.append(f"{k}[{j}]")
+                data.append(v[:, j])
+    arr = np.stack(data, axis=1)
+    buf = io.StringIO()
+    np.savetxt(buf, arr, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
+    atomic_write_text(files[0], buf.getvalue())
+    pos = np.asarray(out["position_ned"])[ok]
+    summary = {
+        "system": case.name,
+        "t_end_s": float(tr.t_end),
+        "impacted": bool(tr.impacted),
+        "num_steps": int(tr.num_steps),
+        "final_position_ned_m": np.asarray(tr.y_end[:3]).tolist(),
+        "drift_m": float(np.hypot(pos[-1, 0] - pos[0, 0], pos[-1, 1] - pos[0, 1])),
+        "max_load_factor": float(np.max(np.asarray(out["load_factor"])[ok])),
+        "max_swing_deg": float(np.degrees(np.max(np.abs(
+            np.asarray(out["seed_angles"])[ok, :2])))),
+    }  # fmt: skip
+    atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
+    if not getattr(args, "no_plot", False):
+        _plot(files[2], np.asarray(tr.ts)[ok], out, ok, case.name)
+    impact = " (ground impact)" if summary["impacted"] else ""
+    print(f"simulated {case.name} to t = {summary['t_end_s']:.2f} s{impact}; "
+          f"wrote {out_dir}")  # fmt: skip
+    return 0
+
+
+def _plot(path, t, out, ok, name):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pos = np.asarray(out["position_ned"])[ok]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 8))
+    ax[0, 0].plot(pos[:, 1], pos[:, 0])
+    ax[0, 0].set(xlabel="east (m)", ylabel="north (m)", title="ground track")
+    ax[0, 0].axis("equal")
+    ax[0, 1].plot(t, np.asarray(out["altitude"])[ok])
+    ax[0, 1].set(xlabel="t (s)", ylabel="altitude (m)")
+    sa = np.degrees(np.asarray(out["seed_angles"])[ok])
+    ax[1, 0].plot(t, sa[:, 0], label="theta (swing)")
+    ax[1, 0].plot(t, sa[:, 1], label="gamma (lateral)")
+    ax[1, 0].set(xlabel="t (s)", ylabel="deg")
+    ax[1, 0].legend()
+    ax[1, 1].plot(t, np.asarray(out["airspeed"])[ok], label="airspeed")
+    ax[1, 1].plot(t, np.asarray(out["velocity_ned"])[ok, 2], label="sink rate")
+    ax[1, 1].set(xlabel="t (s)", ylabel="m/s")
+    ax[1, 1].legend()
+    fig.suptitle(name)
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+# The CLI dispatcher looks the handlers up by command name.
+simulate = simulate_command
+trim = trim_command

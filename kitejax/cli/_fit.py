@@ -1,0 +1,290 @@
+"""`kitejax fit LOG --system FILE [--free NAMES...] [--map MAP.toml] [--out DIR]
+[--start given|equation-error] [--horizons T...]`.
+
+Defaults that work:
+
+- `LOG` is a CSV file or a virtual drop-test folder (`log.csv` + `map.toml`); the channel
+  map is found beside the log when `--map` is omitted (`<stem>.map.toml`, else
+  `map.toml` in the log's folder).
+- The free parameters come from `--free`, else from the system file's `[fit]` table.
+- The initial state comes from `[fit] y0` if given, else from the system file's own
+  scenario (the planar system's `[initial]`, a canopy's scenario table), else, for
+  rigid-body systems with `initial_state()`, from the first samples of the log
+  (GNSS position, or altitude; GNSS velocity; attitude if logged; gyro rates).
+- Controls are taken from a `control` channel of the log if there is one, else from the
+  system file's scenario.
+- Outputs go to `--out` (default `out/fit_<log name>/`): `fit.json`, figures; a table
+  on stdout, progress (iteration, cost, step) on stderr unless `--quiet`.
+
+The `[fit]` table (validated here; the system loaders skip it):
+
+```toml
+[fit]
+free = ["C_x[a0]", "lambda_11", "y0[7]"]   # names (see `kitejax.fit`)
+method = "lm"              # "lm", "gn" or "adam"
+max_steps = 60             # solver steps per outer iteration
+outer_iterations = 4       # noise re-estimation rounds
+segments = 1               # multiple-shooting segments
+start = "given"            # or "equation-error" (aerodynamic weights; needs attitude)
+horizons = [10.0, 30.0]    # optional growing-horizon continuation (s)
+t0 = 0.0                   # optional span (s)
+t1 = 60.0
+channels = ["gnss_pos", "gyro"]   # optional subset of the log's channels
+y0 = [...]                 # optional initial state (length of the state)
+[fit.bounds]
+"lambda_11" = [0.0, 50.0]
+[fit.priors]
+"C_x[a0]" = [0.8, 0.2]     # mean, standard deviation
+```
+
+Exit code: 0 converged, 1 finished without convergence (the report is still written,
+for the best iterate), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+
+import numpy as np
+
+from .._toml import ConfigError, TomlDoc, load_toml
+
+__all__ = ["fit_command", "read_fit_table"]
+
+
+def read_fit_table(doc: TomlDoc, n_states: int) -> dict:
+    """Validate the `[fit]` table of a system file (empty dict if absent)."""
+    if "fit" not in doc.data:
+        return {}
+    sec = doc.section("fit")
+    out: dict = {}
+    if "free" in sec:
+        free = sec.get_any("free")
+        if (
+            not isinstance(free, list)
+            or not all(isinstance(f, str) for f in free)
+            or not free
+        ):
+            raise sec.error(
+                f"expected a non-empty list of parameter names, got {free!r}", "free"
+            )
+        out["free"] = list(free)
+    out["method"] = sec.get_str("method", "lm", choices=("lm", "gn", "adam"))
+    out["max_steps"] = sec.get_int("max_steps", 60, minimum=0)
+    out["outer_iterations"] = sec.get_int("outer_iterations", 4, minimum=1)
+    out["segments"] = sec.get_int("segments", 1, minimum=1)
+    out["start"] = sec.get_str("start", "given", choices=("given", "equation-error"))
+    if "horizons" in sec:
+        hz = sec.get_floats("horizons")
+        if not hz or not all(h > 0 for h in hz):
+            raise sec.error(f"expected positive times (s), got {hz!r}", "horizons")
+        out["horizons"] = list(hz)
+    out["t0"] = sec.get_float("t0", None)
+    out["t1"] = sec.get_float("t1", None)
+    if out["t0"] is not None and out["t1"] is not None and not out["t1"] > out["t0"]:
+        raise sec.error(f"t1 must be > t0, got t0={out['t0']}, t1={out['t1']}", "t1")
+    if "channels" in sec:
+        ch = sec.get_any("channels")
+        if not isinstance(ch, list) or not all(isinstance(c, str) for c in ch) or not ch:
+            raise sec.error(
+                f"expected a non-empty list of channel names, got {ch!r}", "channels"
+            )
+        out["channels"] = list(ch)
+    if "y0" in sec:
+        out["y0"] = np.array(sec.get_floats("y0", length=n_states))
+    bounds = {}
+    b = sec.sub("bounds")
+    for key in b.keys():
+        v = b.get_any(key)
+        if (
+            not isinstance(v, list)
+            or len(v) != 2
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+            or not float(v[0]) < float(v[1])
+        ):
+            raise b.error(f"expected [lower, upper] with lower < upper, got {v!r}", key)
+        bounds[key] = (float(v[0]), float(v[1]))
+    b.finish()
+    priors = {}
+    p = sec.sub("priors")
+    for key in p.keys():
+        v = p.get_any(key)
+        if (
+            not isinstance(v, list)
+            or len(v) != 2
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+            or not (math.isfinite(float(v[1])) and float(v[1]) > 0)
+        ):
+            raise p.error(f"expected [mean, sigma] with sigma > 0, got {v!r}", key)
+        priors[key] = (float(v[0]), float(v[1]))
+    p.finish()
+    out["bounds"], out["priors"] = bounds, priors
+    sec.finish()
+    return out
+
+
+def _y0_from_log(system, log) -> np.ndarray | None:
+    """Initial state of a rigid-body system from the first samples of a log."""
+    init = getattr(system, "initial_state", None)
+    if init is None:
+        return None
+    kinds = {ch.kind: ch for ch in log}
+
+    def first(kind):
+        ch = kinds.get(kind)
+        if ch is None:
+            return None
+        for i in range(ch.values.shape[0]):
+            if np.all(np.isfinite(ch.values[i])):
+                return ch.values[i]
+        return None
+
+    pos = first("position_ned")
+    if pos is None:
+        h = first("altitude")
+        if h is None:
+            return None
+        pos = np.array([0.0, 0.0, -float(h[0])])
+    kw = {}
+    vel = first("velocity_ned")
+    if vel is not None:
+        kw["velocity_ned"] = vel
+    eul = first("euler321")
+    seed = first("seed_angles")
+    if seed is not None:
+        kw["seed_angles"] = seed
+    elif eul is not None:
+        kw["euler321"] = eul
+    else:
+        kw["seed_angles"] = np.zeros(3)
+    om = first("angular_rate")
+    if om is not None:
+        kw["omega_body"] = om
+    return np.asarray(init(np.asarray(pos), **kw))
+
+
+def _scenario(system, doc):
+    try:
+        from ._virtual import scenario_from_doc
+
+        return scenario_from_doc(system, doc)
+    except (ConfigError, ImportError, AttributeError, ValueError):
+        return None
+
+
+def _controls_from_log(log):
+    chans = [ch for ch in log if ch.kind == "control"]
+    if not chans:
+        return None
+    from ..physics._controls import ControlSchedule
+
+    ch = chans[0]
+    return ControlSchedule.from_series(ch.t, ch.values[:, 0], ch.values[:, 1])
+
+
+def fit_command(args: argparse.Namespace) -> int:
+    """Run `kitejax fit` (see the module docstring); returns the exit code."""
+    from ..config._system_file import load_system
+    from ..identify._fit import FitRecord, ParameterSpec, fit
+    from ..identify._report import format_table, write_report
+    from ..logs._channel_map import find_map, load_log
+
+    log_path = os.fspath(args.log)
+    map_path = args.map
+    if map_path is None:
+        csv = os.path.join(log_path, "log.csv") if os.path.isdir(log_path) else log_path
+        if not os.path.exists(csv):
+            raise FileNotFoundError(f"flight log {log_path!r} not found")
+        map_path = find_map(csv)
+    log = load_log(log_path, map_path)
+    doc = load_toml(args.system)
+    system = load_system(doc)
+    n = len(system.state_names())
+    table = read_fit_table(doc, n)
+
+    free = args.free if args.free else table.get("free")
+    if not free:
+        names = list(system.parameter_refs())
+        raise ValueError(
+            f"no free parameters: give --free NAMES... or a [fit] table with "
+            f"free = [...] in {args.system}; system parameters: {names[:40]}"
+            + (" ..." if len(names) > 40 else "")
+        )
+    specs = []
+    for name in free:
+        lo, hi = table.get("bounds", {}).get(name, (-math.inf, math.inf))
+        pm, ps = table.get("priors", {}).get(name, (None, None))
+        specs.append(
+            ParameterSpec(name, lower=lo, upper=hi, prior_mean=pm, prior_sigma=ps)
+        )
+    unknown = set(table.get("bounds", {})) | set(table.get("priors", {}))
+    unknown -= set(free)
+    if unknown:
+        raise ConfigError(
+            f"{args.system}: [fit.bounds]/[fit.priors] name parameters that are not "
+            f"free: {sorted(unknown)}"
+        )
+
+    scen = None
+    y0 = table.get("y0")
+    controls = _controls_from_log(log)
+    t0, t1 = table.get("t0"), table.get("t1")
+    if y0 is None or controls is None:
+        scen = _scenario(system, doc)
+    if y0 is None and scen is not None:
+        y0 = np.asarray(scen[0])
+        if t0 is None:
+            t0 = float(scen[1])
+    if y0 is None:
+        y0 = _y0_from_log(system, log)
+    if y0 is None:
+        raise ValueError(
+            f"no initial state: give [fit] y0 = [...] ({n} values: "
+            f"{list(system.state_names())}) in {args.system}"
+        )
+    if controls is None and scen is not None:
+        controls = scen[3]
+    if t0 is not None or t1 is not None:
+        lo, hi = log.span()
+        log = log.restrict(lo if t0 is None else t0, hi if t1 is None else t1)
+
+    record = FitRecord(
+        log=log,
+        y0=y0,
+        t0=t0,
+        t1=t1,
+        controls=controls,
+        channels=table.get("channels"),
+        segments=table.get("segments", 1),
+    )
+    quiet = bool(getattr(args, "quiet", False))
+    if not quiet:
+        print(
+            f"kitejax fit: {len(free)} free parameters, channels "
+            f"{[c.name for c in log if c.kind != 'control']}, from {log_path}",
+            file=sys.stderr,
+        )
+    result = fit(
+        system,
+        record,
+        specs,
+        method=table.get("method", "lm"),
+        max_steps=table.get("max_steps", 60),
+        outer_iterations=table.get("outer_iterations", 4),
+        start=getattr(args, "start", None) or table.get("start", "given"),
+        horizons=getattr(args, "horizons", None) or table.get("horizons"),
+        progress=None if quiet else True,
+    )
+    out = args.out
+    if out is None:
+        stem = os.path.basename(os.path.normpath(log_path))
+        stem = os.path.splitext(stem)[0]
+        out = os.path.join("out", f"fit_{stem}")
+    inputs = {"log": log.source or log_path, "map": map_path, "system": args.system}
+    paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
+    print(format_table(result))
+    print(f"wrote {', '.join(sorted(paths.values()))}")
+    return 0 if result.converged else 1

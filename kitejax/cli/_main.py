@@ -1,0 +1,122 @@
+"""The `kitejax` command line.
+
+`kitejax stability|simulate|trim FILE` dispatch on the system file's `[system] kind`;
+`kitejax fit LOG --system FILE --free NAMES...` runs an identification. The CLI always
+computes in float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main"]
+
+# kind -> module providing the CLI commands `stability`, `simulate`, `trim`
+# (functions `(system, doc, args) -> int`).
+CLI_MODULES: dict[str, str] = {
+    "planar-parachute-load": "kitejax.cli._planar",
+    "canopy-payload": "kitejax.cli._canopy",
+}
+
+
+def _system_command(command: str, args: argparse.Namespace) -> int:
+    from .._toml import load_toml
+    from ..config._system_file import load_system, system_kind
+
+    doc = load_toml(args.file)
+    kind = system_kind(doc)
+    module = importlib.import_module(CLI_MODULES[kind])
+    handler = getattr(module, command, None)
+    if handler is None:
+        print(
+            f"kitejax {command}: not available for system kind {kind!r}", file=sys.stderr
+        )
+        return 2
+    system = load_system(doc)
+    return int(handler(system, doc, args) or 0)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="kitejax",
+        description="Simulate parachute systems and identify their aerodynamics "
+        "and apparent masses from flight logs.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    st = sub.add_parser("stability", help="equilibrium, linearisation and modes")
+    st.add_argument("file", help="system file (TOML)")
+    st.add_argument("--json", action="store_true", help="print one JSON object")
+
+    tr = sub.add_parser("trim", help="equilibrium (trim) state of a system")
+    tr.add_argument("file", help="system file (TOML)")
+    tr.add_argument("--json", action="store_true", help="print one JSON object")
+
+    si = sub.add_parser("simulate", help="integrate the nonlinear equations")
+    si.add_argument("file", help="system file (TOML)")
+    si.add_argument("--out", default=None, help="output folder (default: ./out/<name>)")
+    si.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
+    si.add_argument("--no-plot", action="store_true", help="skip the figure")
+
+    fi = sub.add_parser("fit", help="fit free parameters to a flight log")
+    fi.add_argument("log", help="flight log (CSV) or virtual drop test folder")
+    fi.add_argument("--system", required=True, help="system file (TOML)")
+    fi.add_argument("--free", nargs="+", default=None, help="names of free parameters")
+    fi.add_argument("--map", default=None, help="channel map (TOML) for the CSV")
+    fi.add_argument("--out", default=None, help="output folder")
+    fi.add_argument(
+        "--start",
+        choices=("given", "equation-error"),
+        default=None,
+        help="start values: the system file's (default) or an equation-error "
+        "estimate of the aerodynamic weights (needs an attitude channel)",
+    )
+    fi.add_argument(
+        "--horizons",
+        type=float,
+        nargs="+",
+        default=None,
+        help="growing-horizon continuation: fit the record up to these times (s) "
+        "first (unstable systems, poor starts)",
+    )
+    fi.add_argument("--no-plot", action="store_true", help="skip the figures")
+    fi.add_argument("--quiet", action="store_true", help="no progress display")
+
+    md = sub.add_parser("make-drop", help="virtual drop test: simulate and record a log")
+    md.add_argument("system", help="system file (TOML) with its initial state")
+    md.add_argument("--out", required=True, help="output folder")
+    md.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
+    md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .._toml import ConfigError
+
+    args = _build_parser().parse_args(argv)
+    try:
+        if args.command == "fit":
+            from ._fit import fit_command
+
+            return int(fit_command(args) or 0)
+        if args.command == "make-drop":
+            from ._virtual import make_drop_command
+
+            return int(make_drop_command(args) or 0)
+        return _system_command(args.command, args)
+    except ConfigError as e:
+        print(f"kitejax: error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as e:
+        print(f"kitejax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

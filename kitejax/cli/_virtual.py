@@ -1,0 +1,217 @@
+"""`kitejax make-drop SYSTEM --out DIR [--seed N] [--t1 T] [--sensors FILE]`.
+
+Simulates the system file's own scenario (its initial state and controls, as
+`kitejax simulate` reads them) and records it with virtual sensors
+(`kitejax.make_virtual_log`). A `[scenario]` table in the sensor file changes the
+scenario without editing the system file: its `t1` sets the end time and each of
+its sub-tables (e.g. `[scenario.initial]`, `[scenario.controls]`, in the system file's
+own syntax) replaces the system file's table of that name. The written `system.toml`
+is the system file with those replacements, so a fit of the record simulates exactly
+what generated it. `--t1` overrides the end time.
+Default sensors: the presets `gnss-10hz`, `imu-100hz` and `baro-20hz` (rigid-body
+systems); systems without rigid-body outputs (the planar system) need a `--sensors` file
+with `output:` channels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import shlex
+import sys
+import tomllib
+from typing import Any
+
+from .._atomic import check_not_input
+from .._toml import ConfigError, TomlDoc, loads_toml
+from ..config._system_file import load_system, system_kind
+
+__all__ = ["make_drop_command", "scenario_from_doc"]
+
+
+def _planar_scenario(system, doc: TomlDoc):
+    from ..config._planar_io import read_planar_file
+
+    pf = read_planar_file(doc)
+    if not system.is_dimensional:
+        raise doc.error(
+            "make-drop needs an SI planar system (give [reference] r, rho, g or use "
+            "[dimensional]): virtual sensors measure in SI units"
+        )
+    if pf.initial is None:
+        raise doc.error("make-drop needs an [initial] table (alpha_deg, ...)")
+    alpha, beta, rate, speed = pf.initial
+    y0 = system.initial_state(alpha, beta, rate, speed * float(system.v0()))
+    return y0, 0.0, pf.t1, None
+
+
+def _canopy_scenario(system, doc: TomlDoc):
+    # The canopy module reads the file's [initial], [controls] and [simulate] tables;
+    # using its reader keeps make-drop and `kitejax simulate` on the same scenario.
+    from ..config._canopy_io import load_case
+
+    case = load_case(doc)
+    return case.y0, 0.0, case.t1, case.controls
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {v!r} to TOML")
+
+
+def _with_overrides(text: str, path: str, overrides: dict[str, dict]) -> str:
+    """The system file's text with whole tables replaced by the scenario's.
+
+    Each table named in `overrides` (and its sub-tables) is cut from the text and
+    written anew at its end; the result is parsed back and checked table by table.
+    """
+    header = re.compile(r"^\s*\[\s*([A-Za-z0-9_.\-]+)\s*\]")
+    names = set(overrides)
+    out, skipping = [], False
+    for line in text.splitlines():
+        m = header.match(line)
+        if m:
+            skipping = m.group(1).split(".")[0] in names
+        if not skipping:
+            out.append(line)
+    out.append("")
+    out.append("# --- replaced by the [scenario] of the make-drop sensor file ---")
+    for name, table in overrides.items():
+        out.append(f"[{name}]")
+        for k, v in table.items():
+            if isinstance(v, dict):
+                raise ConfigError(
+                    f"{path}: [scenario.{name}.{k}]: nested tables are not supported"
+                )
+            out.append(f"{k} = {_toml_value(v)}")
+        out.append("")
+    new_text = "\n".join(out)
+    new = tomllib.loads(new_text)
+    old = tomllib.loads(text)
+    for k in set(old) | set(new):
+        want = overrides[k] if k in overrides else old.get(k)
+        if new.get(k) != want:
+            raise ConfigError(
+                f"{path}: could not replace table [{k}] by the scenario's (the file's "
+                f"layout is unusual); edit the system file instead"
+            )
+    return new_text
+
+
+_SCENARIOS = {
+    "planar-parachute-load": _planar_scenario,
+    "canopy-payload": _canopy_scenario,
+}
+
+
+def scenario_from_doc(system, doc: TomlDoc) -> tuple[Any, float, float | None, Any]:
+    """`(y0, t0, t1 or None, controls)` of a system file's own scenario."""
+    kind = system_kind(doc)
+    if kind not in _SCENARIOS:
+        raise ConfigError(f"{doc.path}: make-drop does not support system kind {kind!r}")
+    return _SCENARIOS[kind](system, doc)
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    parts = [
+        "kitejax",
+        "make-drop",
+        args.system,
+        "--out",
+        args.out,
+        "--seed",
+        str(args.seed),
+    ]
+    if args.t1 is not None:
+        parts += ["--t1", repr(float(args.t1))]
+    if args.sensors is not None:
+        parts += ["--sensors", args.sensors]
+    return shlex.join(parts)
+
+
+def make_drop_command(args: argparse.Namespace) -> int:
+    """Run `kitejax make-drop` (see the module docstring); returns the exit code."""
+    from ..identify._virtual import load_sensors, make_virtual_log
+
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    sensors = load_sensors(args.sensors)
+    with open(args.system, encoding="utf-8") as f:
+        system_text = f.read()
+    t1_override = None
+    if sensors.scenario is not None:
+        sc = sensors.scenario
+        t1_override = sc.get_float("t1", None, positive=True)
+        overrides = {}
+        for key in sc.keys():
+            if key == "t1":
+                continue
+            if not isinstance(sc.data[key], dict):
+                raise sc.error(
+                    f"[scenario] holds t1 and tables that replace the system file's "
+                    f"tables (e.g. [scenario.initial], [scenario.controls]); got "
+                    f"{key} = {sc.data[key]!r}",
+                    key,
+                )
+            sc.get_any(key)
+            overrides[key] = sc.data[key]
+        sc.finish()
+        system_text = _with_overrides(system_text, args.system, overrides)
+        doc_name = f"{args.system} (with the [scenario] tables of {args.sensors})"
+    else:
+        doc_name = args.system
+    doc = loads_toml(system_text, doc_name)
+    system = load_system(doc)
+    y0, t0, t1, controls = scenario_from_doc(system, doc)
+    if t1_override is not None:
+        t1 = t1_override
+    if args.t1 is not None:
+        t1 = float(args.t1)
+    if t1 is None or not math.isfinite(t1) or not t1 > t0:
+        raise ValueError(
+            f"end time: give --t1 (> {t0}) or a [simulation] t1 in {args.system}; "
+            f"got {t1}"
+        )
+    inputs = [args.system] + ([args.sensors] if args.sensors else [])
+    outs = [
+        os.path.join(args.out, f)
+        for f in ("log.csv", "map.toml", "truth.json", "system.toml", "README.md")
+    ]
+    check_not_input(outs, inputs)
+    command = _command_line(args)
+    log, truth = make_virtual_log(
+        system,
+        y0,
+        t0,
+        t1,
+        sensors,
+        controls=controls,
+        seed=int(args.seed),
+        out_dir=args.out,
+        system_toml=system_text,
+        command=command,
+        description=os.path.basename(os.path.normpath(args.out)),
+    )
+    print(
+        f"kitejax make-drop: wrote {args.out}/ (log.csv, map.toml, truth.json, "
+        f"system.toml, README.md)",
+        file=sys.stderr,
+    )
+    end = f"{truth['t_end']:.6g} s" + (" (ground impact)" if truth["impacted"] else "")
+    print(f"simulated {truth['t0']:g} .. {end}; channels:")
+    for ch in log:
+        n = ch.t.shape[0]
+        print(f"  {ch.name:<18} {ch.kind:<24} {n:>6} samples")
+    return 0

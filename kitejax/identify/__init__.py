@@ -1,0 +1,41 @@
+"""Identification: measurement (sensor) models, virtual drop tests generated through them,
+the output-error fit, uncertainty, equation-error start, profile likelihood, report.
+"""
+
+from ._equation_error import canopy_states_from_log as canopy_states_from_log
+from ._equation_error import equation_error_values as equation_error_values
+from ._equation_error import linear_parameters as linear_parameters
+from ._equation_error import savgol as savgol
+from ._fit import FitError as FitError
+from ._fit import FitRecord as FitRecord
+from ._fit import FitResult as FitResult
+from ._fit import ParameterSpec as ParameterSpec
+from ._fit import equation_error_start as equation_error_start
+from ._fit import fit as fit
+from ._measurement import AbstractMeasurement as AbstractMeasurement
+from ._measurement import AccelerationNED as AccelerationNED
+from ._measurement import AngularRate as AngularRate
+from ._measurement import Attitude as Attitude
+from ._measurement import BaroAltitude as BaroAltitude
+from ._measurement import ControlMeasurement as ControlMeasurement
+from ._measurement import GnssPosition as GnssPosition
+from ._measurement import GnssVelocity as GnssVelocity
+from ._measurement import OutputMeasurement as OutputMeasurement
+from ._measurement import SpecificForce as SpecificForce
+from ._measurement import StaticPressure as StaticPressure
+from ._measurement import measurement_for as measurement_for
+from ._profile import profile_likelihood as profile_likelihood
+from ._report import channel_metrics as channel_metrics
+from ._report import fit_summary as fit_summary
+from ._report import format_table as format_table
+from ._report import write_report as write_report
+from ._uncertainty import Uncertainty as Uncertainty
+from ._uncertainty import analyse as analyse
+from ._uncertainty import autocorrelation as autocorrelation
+from ._uncertainty import coloured_middle as coloured_middle
+from ._virtual import SENSOR_PRESETS as SENSOR_PRESETS
+from ._virtual import SensorSpec as SensorSpec
+from ._virtual import SensorSuite as SensorSuite
+from ._virtual import load_sensors as load_sensors
+from ._virtual import make_virtual_log as make_virtual_log
+from ._virtual import parse_sensors as parse_sensors

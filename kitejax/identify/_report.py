@@ -1,0 +1,351 @@
+"""Fit reports: `fit.json`, a terminal parameter table and figures.
+
+Per-channel fit metrics (each component separately, over the samples present):
+
+- RMS of the residual `e = z - y`;
+- coefficient of determination `R^2 = 1 - sum e^2 / sum (z - mean z)^2`;
+- Theil inequality coefficient `TIC = RMS(e) / (sqrt(mean z^2) + sqrt(mean y^2))`
+  (0 = perfect, 1 = no agreement; below ~0.3 is usually called a good match).
+
+Everything is written atomically (`kitejax._atomic`), and an output may never be one of
+the inputs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from ._uncertainty import autocorrelation
+
+__all__ = ["channel_metrics", "fit_summary", "format_table", "write_report"]
+
+
+def channel_metrics(z: np.ndarray, y: np.ndarray, residual: np.ndarray | None = None):
+    """RMS, R^2 and TIC per component of one channel (NaN samples ignored).
+
+    **Arguments:** `z` measured (N, d), `y` predicted (N, d), optional `residual`
+    (N, d) when it is not simply `z - y` (wrapped angles).
+
+    **Returns:** a list of dicts (one per component) with `n`, `rms`, `r2`, `tic`.
+    """
+    z = np.asarray(z, float)
+    y = np.asarray(y, float)
+    e = z - y if residual is None else np.asarray(residual, float)
+    out = []
+    for j in range(z.shape[1]):
+        ok = np.isfinite(z[:, j]) & np.isfinite(e[:, j]) & np.isfinite(y[:, j])
+        zj, yj, ej = z[ok, j], y[ok, j], e[ok, j]
+        n = int(ok.sum())
+        if n == 0:
+            out.append(dict(n=0, rms=math.nan, r2=math.nan, tic=math.nan))
+            continue
+        rms = float(np.sqrt(np.mean(ej**2)))
+        ss = float(np.sum((zj - zj.mean()) ** 2))
+        r2 = 1.0 - float(np.sum(ej**2)) / ss if ss > 0 else math.nan
+        den = float(np.sqrt(np.mean(zj**2)) + np.sqrt(np.mean(yj**2)))
+        tic = rms / den if den > 0 else math.nan
+        out.append(dict(n=n, rms=rms, r2=r2, tic=tic))
+    return out
+
+
+def _f(x):
+    """JSON-safe float."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def fit_summary(result, *, inputs: dict | None = None) -> dict:
+    """The content of `fit.json` as a plain dict."""
+    u = result.uncertainty
+    m = result.n_physical
+    params = []
+    for i in range(m):
+        d = dict(
+            name=result.names[i],
+            kind=result.kinds[i],
+            value=_f(result.values[i]),
+            start=_f(result.start[i]),
+        )
+        if u is not None:
+            d.update(
+                std=_f(u.std[i]),
+                std_coloured=_f(u.std_coloured[i]),
+                ci95=[_f(u.ci95[i, 0]), _f(u.ci95[i, 1])],
+            )
+        params.append(d)
+    channels = []
+    for k, rec in enumerate(result.records):
+        for c in result.channel_names[k]:
+            ch = rec.log[c]
+            mets = channel_metrics(
+                ch.values, result.predictions[k][c], result.residuals[k][c]
+            )
+            for j, mt in enumerate(mets):
+                channels.append(
+                    dict(
+                        record=k,
+                        channel=c,
+                        kind=ch.kind,
+                        component=ch.components[j],
+                        unit=ch.units[j],
+                        n=mt["n"],
+                        sigma=_f(result.sigma[k][c][j]),
+                        rms=_f(mt["rms"]),
+                        r2=_f(mt["r2"]),
+                        tic=_f(mt["tic"]),
+                    )
+                )
+    out = dict(
+        status=result.status,
+        message=result.message,
+        converged=result.converged,
+        cost=_f(result.cost),
+        gradient_cosine=_f(result.gradient_cosine),
+        iterations=result.n_iterations,
+        model_evaluations=result.n_evaluations,
+        wall_time_s=_f(result.wall_time),
+        system=type(result.system).__name__,
+        records=[
+            dict(source=r.log.source, y0=[_f(v) for v in result.y0s[k]])
+            for k, r in enumerate(result.records)
+        ],
+        parameters=params,
+        channels=channels,
+        convergence_log=[{k: _jsonable(v) for k, v in h.items()} for h in result.history],
+    )
+    if u is not None:
+        names = u.names
+        out["correlation"] = dict(
+            names=names,
+            matrix=[[_f(x) for x in row] for row in u.correlation],
+            flagged=[dict(a=a, b=b, r=_f(r)) for a, b, r in u.high_correlations],
+        )
+        out["identifiability"] = dict(
+            condition_number=_f(u.condition_number),
+            singular_values=[_f(s) for s in u.singular_values],
+            null_directions=[
+                [dict(name=n, coefficient=_f(c)) for n, c in d] for d in u.null_directions
+            ],
+            warnings=list(u.warnings),
+            coloured_lag_windows=dict(u.lags),
+        )
+    if inputs:
+        out["inputs"] = {k: os.fspath(v) for k, v in inputs.items() if v is not None}
+    return out
+
+
+def _jsonable(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return _f(v)
+    return v
+
+
+def format_table(result) -> str:
+    """The parameter table printed by `kitejax fit`."""
+    u = result.uncertainty
+    m = result.n_physical
+    w = max(10, max(len(n) for n in result.names[:m]))
+    head = (
+        f"{'parameter':<{w}}  {'estimate':>13}  {'std err':>11}  {'std (col.)':>11}  "
+        f"{'95% interval':>27}  {'start':>11}"
+    )
+    lines = [head, "-" * len(head)]
+    for i in range(m):
+        v = result.values[i]
+        if u is not None:
+            s, sc = u.std[i], u.std_coloured[i]
+            lo, hi = u.ci95[i]
+            lines.append(
+                f"{result.names[i]:<{w}}  {v:>13.6g}  {s:>11.3g}  {sc:>11.3g}  "
+                f"[{lo:>11.5g}, {hi:>11.5g}]  {result.start[i]:>11.5g}"
+            )
+        else:
+            lines.append(f"{result.names[i]:<{w}}  {v:>13.6g}  {result.start[i]:>11.5g}")
+    lines.append("")
+    lines.append(
+        f"status: {result.status} ({result.message}); {result.n_iterations} iterations, "
+        f"{result.n_evaluations} model evaluations, {result.wall_time:.1f} s"
+    )
+    if u is not None:
+        lines.append(f"condition number (column-scaled): {u.condition_number:.3g}")
+        for wmsg in u.warnings:
+            lines.append(f"warning: {wmsg}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------
+# Figures
+# ----------------------------------------------------------------------------------------
+
+
+def _series(result, k):
+    """(label, t, z, y, e, unit, e_white) per channel component of record k; `e_white`
+    is the residual as the fit weighs it (whitened where the channel states a
+    Gauss-Markov noise part), or None."""
+    out = []
+    rec = result.records[k]
+    wr = result.extra.get("weighted_residual")
+    rows = {(kk, c): (off, N, d) for kk, c, off, N, d in result.residual_layout}
+    for c in result.channel_names[k]:
+        ch = rec.log[c]
+        y = result.predictions[k][c]
+        e = result.residuals[k][c]
+        ew = None
+        if wr is not None and getattr(ch, "markov_sigma", None) is not None:
+            off, N, d = rows[(k, c)]
+            ew = np.where(
+                ch.valid, np.asarray(wr)[off : off + N * d].reshape(N, d), np.nan
+            )
+        for j in range(ch.dim):
+            out.append(
+                (
+                    f"{c}.{ch.components[j]}",
+                    ch.t,
+                    ch.values[:, j],
+                    y[:, j],
+                    e[:, j],
+                    ch.units[j],
+                    None if ew is None else ew[:, j],
+                )
+            )
+    return out
+
+
+def _grid(n):
+    cols = min(3, n)
+    rows = int(math.ceil(n / cols))
+    return rows, cols
+
+
+def _figure_series(result, k, what: str):
+    import matplotlib.pyplot as plt
+
+    ser = _series(result, k)
+    rows, cols = _grid(len(ser))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.3 * rows), squeeze=False)
+    for ax, (label, t, z, y, e, unit, ew) in zip(axes.flat, ser, strict=False):
+        if what == "fit":
+            ax.plot(t, z, ".", ms=1.5, color="0.55", label="measured")
+            ax.plot(t, y, "-", lw=1.0, color="C0", label="simulated")
+        elif what == "residuals":
+            ax.plot(t, e, ".", ms=1.5, color="C3")
+            ax.axhline(0.0, color="k", lw=0.6)
+        else:
+            if ew is not None:  # GLS channel: the whitened residual is the white one
+                e = ew
+                label = label + " (whitened)"
+            ok = np.isfinite(e)
+            ee = np.where(ok, e, 0.0)
+            n = int(ok.sum())
+            maxlag = max(2, min(len(ee) - 1, len(ee) // 5))
+            ac = autocorrelation(ee, maxlag)
+            ac = ac / ac[0] if ac[0] > 0 else ac
+            dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+            lags = np.arange(maxlag + 1) * dt
+            ax.plot(lags, ac, "-", lw=1.0, color="C2")
+            band = 2.0 / math.sqrt(max(n, 1))
+            ax.axhspan(-band, band, color="0.85")
+            ax.axhline(0.0, color="k", lw=0.6)
+            ax.set_xlabel("lag (s)")
+        ax.set_title(label + ("" if what == "autocorr" else f" ({unit})"), fontsize=8)
+        ax.tick_params(labelsize=7)
+        if what != "autocorr":
+            ax.set_xlabel("t (s)", fontsize=7)
+    for ax in list(axes.flat)[len(ser) :]:
+        ax.set_visible(False)
+    if what == "fit":
+        axes.flat[0].legend(fontsize=7)
+    titles = dict(
+        fit="measured vs simulated",
+        residuals="residuals (measured - simulated)",
+        autocorr="residual autocorrelation (grey: white-noise 95% band)",
+    )
+    fig.suptitle(f"record {k}: {titles[what]}", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _figure_correlation(result):
+    import matplotlib.pyplot as plt
+
+    u = result.uncertainty
+    m = len(u.names)
+    size = max(4.0, 0.38 * m + 2.0)
+    fig, ax = plt.subplots(figsize=(size + 1.0, size))
+    im = ax.imshow(u.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.set_xticks(range(m), u.names, rotation=90, fontsize=7)
+    ax.set_yticks(range(m), u.names, fontsize=7)
+    if m <= 25:
+        for i in range(m):
+            for j in range(m):
+                r = u.correlation[i, j]
+                ax.text(
+                    j,
+                    i,
+                    f"{r:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=5,
+                    color="k" if abs(r) < 0.9 or i == j else "yellow",
+                )
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    ax.set_title("parameter correlation (|r| > 0.9 in yellow)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def write_report(
+    result,
+    out_dir: str | os.PathLike,
+    *,
+    inputs: dict | None = None,
+    plots: bool = True,
+) -> dict[str, str]:
+    """Write `fit.json` (and the figures) into `out_dir`.
+
+    **Arguments:**
+
+    - `result`: a [`FitResult`][kitejax.FitResult].
+    - `out_dir`: output folder (created).
+    - `inputs`: mapping label -> input path (recorded in fit.json, and never
+      overwritten).
+    - `plots`: write the PNG figures.
+
+    **Returns:** mapping label -> path of every file written.
+    """
+    out_dir = os.fspath(out_dir)
+    paths = {"fit.json": os.path.join(out_dir, "fit.json")}
+    if plots:
+        for k in range(len(result.records)):
+            sfx = "" if len(result.records) == 1 else f"_record{k}"
+            for what in ("fit", "residuals", "autocorr"):
+                paths[f"{what}{sfx}"] = os.path.join(out_dir, f"{what}{sfx}.png")
+        if result.uncertainty is not None:
+            paths["correlation"] = os.path.join(out_dir, "correlation.png")
+    in_paths = [v for v in (inputs or {}).values() if v is not None]
+    check_not_input(paths.values(), [os.fspath(p) for p in in_paths])
+    summary = fit_summary(result, inputs=inputs)
+    atomic_write_text(paths["fit.json"], json.dumps(summary, indent=1) + "\n")
+    if plots:
+        import matplotlib.pyplot as plt
+
+        for k in range(len(result.records)):
+            sfx = "" if len(result.records) == 1 else f"_record{k}"
+            for what in ("fit", "residuals", "autocorr"):
+                fig = _figure_series(result, k, what)
+                atomic_savefig(fig, paths[f"{what}{sfx}"], dpi=110)
+                plt.close(fig)
+        if result.uncertainty is not None:
+            fig = _figure_correlation(result)
+            atomic_savefig(fig, paths["correlation"], dpi=110)
+            plt.close(fig)
+    return paths

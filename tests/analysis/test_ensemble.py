@@ -1,0 +1,152 @@
+"""simulate_ensemble: vmap == loop, chunked lax.map == vmap, per-member success flags,
+gradients through the ensemble == loop of gradients, and sharding over two (virtual) CPU
+devices in a subprocess. The canopy-specific ensemble check is in test_canopy.py."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import kitejax as kj
+from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
+
+
+class _DragFall(kj.AbstractSystem):
+    k: jax.Array
+    g: jax.Array
+
+    def state_names(self):
+        return ("h (m)", "vz_up (m/s)")
+
+    def vector_field(self, t, y, controls):
+        u = 0.0 if controls is None else controls(t)[0]
+        return jnp.stack([y[1], -self.g - self.k * y[1] * jnp.abs(y[1]) + u])
+
+    def outputs(self, t, y, controls):
+        return {"h": y[0]}
+
+    def termination_height(self, t, y):
+        return y[0]
+
+    def parameter_refs(self):
+        return {
+            "k": kj.ParamRef(lambda s: s.k, positive=True),
+            "g": kj.ParamRef(lambda s: s.g),
+        }
+
+
+BASE = _DragFall(k=jnp.array(0.02), g=jnp.array(9.81))
+TS = jnp.linspace(0.0, 20.0, 21)
+KS = jnp.array([[0.01], [0.02], [0.05], [0.1], [0.3]])
+
+
+def _loop(values, y0s):
+    out = []
+    for v, y0 in zip(values, y0s, strict=True):
+        s = BASE.with_parameters(["k"], v)
+        out.append(kj.simulate(s, y0, 0.0, 20.0, ts=TS))
+    return out
+
+
+@pytest.mark.slow
+def test_vmap_equals_loop_and_chunks():
+    y0s = jnp.stack([jnp.array([h, 0.0]) for h in (500.0, 100.0, 800.0, 50.0, 300.0)])
+    sysb = batch_parameters(BASE, ["k"], KS)
+    ens = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS)
+    loop = _loop(KS, y0s)
+    for b, tr in enumerate(loop):
+        np.testing.assert_allclose(
+            np.asarray(ens.ys[b]), np.asarray(tr.ys), rtol=1e-9, atol=1e-9
+        )
+        assert bool(ens.impacted[b]) == bool(tr.impacted)
+        np.testing.assert_allclose(float(ens.t_end[b]), float(tr.t_end), rtol=1e-10)
+    # Some members hit the ground, some do not: the flags are per member.
+    assert set(np.asarray(ens.impacted).tolist()) == {True, False}
+    assert np.all(np.asarray(ens.success))
+    # Chunked (padded: 5 members in chunks of 2) gives the same answer.
+    ch = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, chunk_size=2)
+    assert ch.ys.shape == ens.ys.shape
+    np.testing.assert_allclose(
+        np.asarray(ch.ys), np.asarray(ens.ys), rtol=1e-12, atol=1e-12
+    )
+    # One shared y0 broadcast to all members.
+    one = simulate_ensemble(sysb, y0s[0], 0.0, 20.0, ts=TS)
+    assert one.ys.shape[0] == 5
+
+
+def test_failed_member_is_flagged_not_raised():
+    # max_steps too small for the stiffest member: it fails, the others succeed.
+    sysb = batch_parameters(BASE, ["k"], jnp.array([[0.01], [500.0]]))
+    ens = simulate_ensemble(
+        sysb, jnp.array([1000.0, 0.0]), 0.0, 20.0, ts=TS, max_steps=60
+    )
+    ok = np.asarray(ens.success)
+    assert ok.tolist() == [True, False]
+
+
+@pytest.mark.slow
+def test_gradient_through_ensemble_equals_loop_of_gradients():
+    y0 = jnp.array([2000.0, -5.0])
+
+    def loss_ens(ks):
+        sysb = batch_parameters(BASE, ["k"], ks[:, None])
+        tr = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS)
+        return jnp.sum(tr.ys[:, -1, 0] ** 2) * 1e-6
+
+    def loss_one(k):
+        tr = kj.simulate(BASE.with_parameters(["k"], k[None]), y0, 0.0, 20.0, ts=TS)
+        return tr.ys[-1, 0] ** 2 * 1e-6
+
+    ks = jnp.array([0.01, 0.03, 0.2])
+    g = jax.grad(loss_ens)(ks)
+    g_loop = jnp.stack([jax.grad(loss_one)(k) for k in ks])
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g_loop), rtol=1e-8)
+    eps = 1e-7
+    fd = (loss_one(ks[1] + eps) - loss_one(ks[1] - eps)) / (2 * eps)
+    np.testing.assert_allclose(float(g[1]), float(fd), rtol=1e-5)
+
+
+def test_bad_sizes():
+    with pytest.raises(ValueError, match=r"values must have shape \(members, 1\)"):
+        batch_parameters(BASE, ["k"], jnp.ones(3))
+    sysb = batch_parameters(BASE, ["k"], KS)
+    with pytest.raises(ValueError, match="inconsistent ensemble sizes"):
+        simulate_ensemble(sysb, jnp.zeros((3, 2)), 0.0, 1.0)
+    with pytest.raises(ValueError, match="chunk_size must be >= 1"):
+        simulate_ensemble(sysb, jnp.zeros((5, 2)), 0.0, 1.0, chunk_size=0)
+
+
+@pytest.mark.slow
+def test_sharded_over_two_cpu_devices_equals_single_device():
+    code = textwrap.dedent(
+        f"""
+        import jax, jax.numpy as jnp, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        assert len(jax.devices()) == 2, jax.devices()
+        import sys; sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_ensemble import BASE, KS, TS
+        from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
+        sysb = batch_parameters(BASE, ["k"], KS)
+        y0 = jnp.array([800.0, 0.0])
+        a = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS)
+        b = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, shard=False)
+        np.testing.assert_allclose(np.asarray(a.ys), np.asarray(b.ys), rtol=1e-12)
+        assert a.ys.shape[0] == 5
+        print("OK")
+        """
+    )
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        JAX_PLATFORMS="cpu",
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "OK" in out.stdout

@@ -1,0 +1,123 @@
+"""Uncertainty analysis (kitejax.identify._uncertainty): autocorrelation, the coloured-
+residual correction against the exact sandwich covariance and Monte Carlo scatter,
+Cramér-Rao bounds, correlation flags and identifiability warnings."""
+
+import types
+
+import numpy as np
+import pytest
+
+from kitejax.identify._uncertainty import analyse, autocorrelation, coloured_middle
+
+
+def test_autocorrelation_matches_direct_sum():
+    rng = np.random.default_rng(0)
+    e = rng.standard_normal(257)
+    ac = autocorrelation(e, 20)
+    direct = np.array([np.sum(e[: len(e) - k] * e[k:]) / len(e) for k in range(21)])
+    np.testing.assert_allclose(ac, direct, rtol=1e-12, atol=1e-14)
+
+
+def test_white_residuals_give_plain_bound():
+    rng = np.random.default_rng(1)
+    N = 4000
+    t = np.linspace(0, 1, N)
+    J = np.stack([np.ones(N), t, np.sin(7 * t)], axis=1)
+    e = rng.standard_normal(N)
+    mid0, L0 = coloured_middle(J, e, max_lag=0)
+    np.testing.assert_allclose(mid0, np.mean(e**2) * J.T @ J, rtol=1e-12)
+    mid, L = coloured_middle(J, e)
+    assert L <= 8  # white: the autocorrelation drops into its band at once
+    np.testing.assert_allclose(np.diag(mid), np.diag(J.T @ J), rtol=0.15)
+
+
+def _ar1(rng, n, phi, sigma):
+    w = rng.standard_normal(n) * sigma * np.sqrt(1 - phi**2)
+    e = np.empty(n)
+    e[0] = sigma * rng.standard_normal()
+    for i in range(1, n):
+        e[i] = phi * e[i - 1] + w[i]
+    return e
+
+
+def test_coloured_correction_matches_exact_sandwich_and_monte_carlo():
+    # Linear model z = A p + e with AR(1) noise (phi = 0.9): the least-squares estimate
+    # has covariance (A^T A)^-1 A^T Sigma A (A^T A)^-1 exactly. The plain bound
+    # sigma^2 (A^T A)^-1 is optimistic by ~sqrt((1+phi)/(1-phi)) = 4.4 in std; the
+    # Morelli-Klein correction from the residuals must match the exact one.
+    rng = np.random.default_rng(2)
+    N, phi, sigma = 1500, 0.9, 0.3
+    t = np.linspace(0, 10, N)
+    A = np.stack([np.ones(N), t / 10, np.sin(t)], axis=1)
+    k = np.arange(N)
+    Sigma = sigma**2 * phi ** np.abs(k[:, None] - k[None, :])
+    AtA_inv = np.linalg.inv(A.T @ A)
+    exact = AtA_inv @ A.T @ Sigma @ A @ AtA_inv
+    std_exact = np.sqrt(np.diag(exact))
+    est, std_c, std_plain = [], [], []
+    for _ in range(300):
+        z = A @ np.array([1.0, 2.0, -0.5]) + _ar1(rng, N, phi, sigma)
+        p, *_ = np.linalg.lstsq(A, z, rcond=None)
+        r = z - A @ p
+        s = np.sqrt(np.mean(r**2))  # re-estimated noise level, as the fit does
+        J, e = A / s, r / s
+        Minv = np.linalg.inv(J.T @ J)
+        mid, _ = coloured_middle(J, e)
+        std_c.append(np.sqrt(np.diag(Minv @ mid @ Minv)))
+        std_plain.append(np.sqrt(np.diag(Minv)))
+        est.append(p)
+    est, std_c, std_plain = np.array(est), np.array(std_c), np.array(std_plain)
+    scatter = est.std(axis=0, ddof=1)
+    # Monte Carlo scatter vs the exact covariance (sanity of the setup): 300 samples.
+    np.testing.assert_allclose(scatter, std_exact, rtol=0.15)
+    # The plain bound is far too small; the corrected one is within 25%.
+    assert np.all(std_plain.mean(axis=0) < 0.4 * std_exact)
+    np.testing.assert_allclose(std_c.mean(axis=0), std_exact, rtol=0.25)
+
+
+def _fake_result(J, e, names, values):
+    N = J.shape[0]
+    return types.SimpleNamespace(
+        jacobian=J,
+        extra={"weighted_residual": e},
+        names=names,
+        values=np.asarray(values, float),
+        n_physical=len(names),
+        residual_layout=[(0, "z", 0, N, 1)],
+    )
+
+
+def test_analyse_crb_correlations_and_identifiability():
+    rng = np.random.default_rng(3)
+    N = 500
+    t = np.linspace(0, 1, N)
+    a, b = np.ones(N), t
+    # c and d enter only through their sum: an unidentifiable combination.
+    J = np.stack([a, b, t**2, t**2], axis=1) * 10.0
+    e = rng.standard_normal(N)
+    u = analyse(_fake_result(J, e, ["a", "b", "c", "d"], [1.0, 2.0, 3.0, 4.0]))
+    assert u.condition_number > 1e8
+    assert len(u.null_directions) == 1
+    combo = dict(u.null_directions[0])
+    assert set(combo) == {"c", "d"}
+    assert combo["c"] == pytest.approx(-combo["d"], rel=1e-6)
+    assert any(
+        "unidentifiable combination" in w and "c" in w and "d" in w for w in u.warnings
+    )
+
+    # Identifiable case: the plain covariance is (J^T J)^-1 exactly.
+    J2 = J[:, :3]
+    u2 = analyse(_fake_result(J2, e, ["a", "b", "c"], [1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(u2.covariance, np.linalg.inv(J2.T @ J2), rtol=1e-8)
+    # b and c are strongly correlated on [0, 1] (t and t^2): flagged above 0.9.
+    assert ("b", "c") in {(x, y) for x, y, _ in u2.high_correlations}
+    assert np.allclose(np.diag(u2.correlation), 1.0)
+    assert u2.ci95.shape == (3, 2)
+    assert np.all(u2.ci95[:, 0] < u2.values) and np.all(u2.ci95[:, 1] > u2.values)
+
+
+def test_zero_sensitivity_is_reported():
+    N = 100
+    J = np.stack([np.ones(N), np.zeros(N)], axis=1)
+    u = analyse(_fake_result(J, np.zeros(N) + 0.1, ["a", "ghost"], [1.0, 1.0]))
+    assert any("'ghost' has no influence" in w for w in u.warnings)
