@@ -179,6 +179,7 @@ from .logs._log_presets import (
 # isort: split
 from .identify._equation_error import (
     canopy_states_from_log,
+    equation_error_start,
     equation_error_values,
     linear_parameters,
     savgol,
@@ -188,7 +189,6 @@ from .identify._fit import (
     FitRecord,
     FitResult,
     ParameterSpec,
-    equation_error_start,
     fit,
 )
 from .identify._profile import profile_likelihood

@@ -3,6 +3,7 @@ the output-error fit, uncertainty, equation-error start, profile likelihood, rep
 """
 
 from ._equation_error import canopy_states_from_log as canopy_states_from_log
+from ._equation_error import equation_error_start as equation_error_start
 from ._equation_error import equation_error_values as equation_error_values
 from ._equation_error import linear_parameters as linear_parameters
 from ._equation_error import savgol as savgol
@@ -10,7 +11,6 @@ from ._fit import FitError as FitError
 from ._fit import FitRecord as FitRecord
 from ._fit import FitResult as FitResult
 from ._fit import ParameterSpec as ParameterSpec
-from ._fit import equation_error_start as equation_error_start
 from ._fit import fit as fit
 from ._measurement import AbstractMeasurement as AbstractMeasurement
 from ._measurement import AccelerationNED as AccelerationNED

@@ -36,6 +36,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ..physics._frames import (
     dcm_to_quat,
@@ -43,8 +44,14 @@ from ..physics._frames import (
     quat_to_dcm,
     seed_angles_to_dcm,
 )
+from ..systems._base import AbstractSystem
 
-__all__ = ["canopy_states_from_log", "linear_parameters", "savgol"]
+__all__ = [
+    "canopy_states_from_log",
+    "equation_error_start",
+    "linear_parameters",
+    "savgol",
+]
 
 _ATTITUDE_KINDS = ("attitude_quat", "euler321", "seed_angles")
 
@@ -348,3 +355,76 @@ def equation_error_values(
             + ", ".join(f"{v:.3g}" for v in np.sqrt(np.nanmean(res**2, axis=0)))
         )
     return {n: float(v) for n, v in zip(lin, x, strict=True)}
+
+
+# ----------------------------------------------------------------------------------------
+# Equation error: a linear least-squares start for parameters that enter linearly
+# ----------------------------------------------------------------------------------------
+
+
+def equation_error_start(
+    system: AbstractSystem,
+    names: Sequence[str],
+    ts: Float[Array, " N"],
+    ys: Float[Array, "N n"],
+    ydots: Float[Array, "N n"],
+    *,
+    rows: Sequence[int] | None = None,
+    controls=None,
+    weights: Float[Array, " n"] | None = None,
+    check_linear: bool = True,
+) -> np.ndarray:
+    """Equation-error estimate of parameters that enter the vector field linearly.
+
+    The aerodynamic weights enter the force and moment linearly (coefficient =
+    `features @ weights`), and the momentum equations are solved linearly for the
+    accelerations, so `y' = f(t, y; w)` is affine in those weights for fixed states:
+    `y' = b(t, y) + A(t, y) w` with `A = df/dw` (forward mode) and `b = f(t, y; 0)`.
+    Given state estimates `ys` and their derivatives `ydots` (from the data), the
+    weights follow from one linear least-squares problem over all samples and rows.
+
+    **Arguments:**
+
+    - `system`, `names`: the system and the names of the linear parameters.
+    - `ts`, `ys`, `ydots`: times, states and state derivatives (from measurements).
+    - `rows`: state rows to use (default: all rows on which the parameters act).
+    - `controls`: the known inputs.
+    - `weights`: (n,) row weights (e.g. 1/noise of each derivative).
+    - `check_linear`: verify that `f` is affine in the parameters (ValueError if not).
+
+    **Returns:** the estimates (numpy, in the order of `names`).
+    """
+    names = list(names)
+    ts, ys, ydots = jnp.asarray(ts), jnp.asarray(ys), jnp.asarray(ydots)
+    if ys.ndim != 2 or ydots.shape != ys.shape or ts.shape != (ys.shape[0],):
+        raise ValueError(
+            f"equation_error_start: need ts (N,), ys and ydots (N, n); got {ts.shape}, "
+            f"{ys.shape}, {ydots.shape}"
+        )
+    w0 = system.get_parameters(names)
+
+    def field(w, t, y):
+        return system.with_parameters(names, w).vector_field(t, y, controls)
+
+    A = jax.vmap(lambda t, y: jax.jacfwd(field)(w0, t, y))(ts, ys)  # (N, n, p)
+    b = jax.vmap(lambda t, y: field(jnp.zeros_like(w0), t, y))(ts, ys)  # (N, n)
+    if check_linear:
+        w1 = w0 + 0.37 * (jnp.abs(w0) + 1.0)
+        A1 = jax.vmap(lambda t, y: jax.jacfwd(field)(w1, t, y))(ts[:5], ys[:5])
+        err = jnp.max(jnp.abs(A1 - A[:5])) / (jnp.max(jnp.abs(A[:5])) + 1e-300)
+        if float(err) > 1e-6:
+            raise ValueError(
+                f"equation_error_start: the vector field is not linear in {names} "
+                f"(relative change of df/dw {float(err):.2e}); use the output-error fit"
+            )
+    A, b = np.asarray(A), np.asarray(b)
+    active = np.flatnonzero(np.any(np.abs(A) > 0, axis=(0, 2)))
+    use = active if rows is None else np.asarray(rows)
+    wt = np.ones(ys.shape[1]) if weights is None else np.asarray(weights)
+    lhs = (A[:, use, :] * wt[use][None, :, None]).reshape(-1, len(names))
+    rhs = ((np.asarray(ydots) - b)[:, use] * wt[use][None, :]).reshape(-1)
+    ok = np.all(np.isfinite(lhs), axis=1) & np.isfinite(rhs)
+    if ok.sum() < len(names):
+        raise ValueError("equation_error_start: not enough finite samples")
+    sol, *_ = np.linalg.lstsq(lhs[ok], rhs[ok], rcond=None)
+    return sol

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
 
-from kitejax.identify._fit import FitRecord, _bucket, _whiten, _whitening, fit
+from kitejax.identify._fit import FitRecord, fit
+from kitejax.identify._records import _bucket, _whiten, _whitening
 from kitejax.logs._channel_map import ConfigError, channel_map_from_text, read_csv_text
 from kitejax.logs._flightlog import Channel, FlightLog
 

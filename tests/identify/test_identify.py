@@ -1,7 +1,7 @@
-"""Output-error fitting engine (kitejax.identify._fit): Jacobians vs finite differences,
-exact recovery and covariance on a model whose outputs are linear in the parameters,
-joint fits, multiple shooting, transforms, priors, equation error, bad inputs and
-divergence handling."""
+"""Output-error fitting engine (kitejax.identify._fit and its stages): Jacobians vs
+finite differences, exact recovery and covariance on a model whose outputs are linear
+in the parameters, joint fits, multiple shooting, transforms, priors, equation error,
+bad inputs and divergence handling."""
 
 import equinox as eqx
 import jax
@@ -9,16 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kitejax.identify._fit import (
-    FitError,
-    FitRecord,
-    ParameterSpec,
-    _jacobian_jit,
-    _LSQFn,
-    _residual_jit,
-    equation_error_start,
-    fit,
-)
+from kitejax.identify._equation_error import equation_error_start
+from kitejax.identify._fit import FitError, FitRecord, ParameterSpec, fit
+from kitejax.identify._problem import _LSQFn
+from kitejax.identify._solver import _jacobian_jit, _residual_jit
 from kitejax.logs._flightlog import Channel, FlightLog
 from kitejax.systems._base import AbstractSystem, ParamRef
 

@@ -1,0 +1,355 @@
+"""The free parameters of a fit: names, bounds, transforms and priors.
+
+A fit's unknowns are chosen by name: any of `system.parameter_refs()`, any measurement
+parameter (`"<channel>.bias[i]"`, `"<channel>.dt"`, ...), and initial-state entries
+`"y0[i]"` or `"y0.<state>"` (state names from `system.state_names()`, without units).
+In a joint fit of several records, system parameters are shared while initial states
+and measurement parameters belong to each record (`"<name>#k"` for record `k`).
+
+Each unknown is optimised in a scaled, unconstrained coordinate `theta`: identity
+(`p = s theta`), log for positive parameters (`p = lo + (p0 - lo) exp(theta)`), or a
+logistic map into finite bounds. Gaussian priors add residuals `(p - mu) / sigma`.
+
+This module resolves the names ([`resolve_parameters`][]) and turns them into the
+static descriptions `_Unknown` that the residual problem (`_problem.py`) maps from
+`theta` to physical values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from jaxtyping import Array
+
+from ..systems._base import AbstractSystem, ParamRef
+from ._records import FitRecord
+
+__all__ = ["ParameterSpec", "resolve_parameters"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterSpec:
+    """How one free parameter is estimated.
+
+    - `name`: the parameter's name (see the module docstring).
+    - `lower`, `upper`: bounds (physical units); `-inf`/`inf` for none.
+    - `transform`: `"auto"` (log if the parameter is positive or has only a lower
+      bound, logistic if it has two finite bounds, identity otherwise), `"log"`,
+      `"logistic"` or `"identity"`.
+    - `prior_mean`, `prior_sigma`: optional Gaussian prior (both or neither).
+    - `scale`: the typical size used to scale an identity-transformed parameter
+      (default `|start|`, or 1 if that is 0).
+    """
+
+    name: str
+    lower: float = -math.inf
+    upper: float = math.inf
+    transform: Literal["auto", "log", "logistic", "identity"] = "auto"
+    prior_mean: float | None = None
+    prior_sigma: float | None = None
+    scale: float | None = None
+
+    def __post_init__(self):
+        if not (self.lower < self.upper):
+            raise ValueError(
+                f"parameter {self.name!r}: need lower < upper, got lower={self.lower}, "
+                f"upper={self.upper}"
+            )
+        if self.transform not in ("auto", "log", "logistic", "identity"):
+            raise ValueError(
+                f"parameter {self.name!r}: transform must be auto, log, logistic or "
+                f"identity, got {self.transform!r}"
+            )
+        if (self.prior_mean is None) != (self.prior_sigma is None):
+            raise ValueError(
+                f"parameter {self.name!r}: give both prior_mean and prior_sigma "
+                f"or neither"
+            )
+        if self.prior_sigma is not None and not (
+            math.isfinite(self.prior_sigma) and self.prior_sigma > 0
+        ):
+            raise ValueError(
+                f"parameter {self.name!r}: prior_sigma must be finite and > 0, "
+                f"got {self.prior_sigma}"
+            )
+        if self.scale is not None and not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(
+                f"parameter {self.name!r}: scale must be finite and > 0, got {self.scale}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Unknown:
+    """One scalar unknown of the fit after name resolution (static description)."""
+
+    name: str  # display name ("C_x[a1]", "y0[3]#1", "seg1.y0[2]#0")
+    # root -> leaf. Excluded from equality/hash (as is `start`), so that two fits of
+    # the same structure (e.g. a batch of noise realisations) share one compilation.
+    where: Callable[[Any], Array] = dataclasses.field(compare=False)
+    index: tuple[int, ...]
+    kind: str  # "system", "measurement", "y0", "segment"
+    record: int  # -1 for shared
+    transform: str  # "identity", "log", "upperlog", "logistic"
+    lower: float = dataclasses.field(compare=False)
+    upper: float = dataclasses.field(compare=False)
+    start: float = dataclasses.field(compare=False)
+    scale: float = dataclasses.field(compare=False, default=1.0)
+    prior_mean: float | None = None
+    prior_sigma: float | None = None
+
+    # Constants (a, b) of the map theta -> physical value; they are passed to the
+    # traced code as arrays (see `_Problem.tr_a/tr_b`), so that fits differing only in
+    # start values or bounds share one compilation.
+    def constants(self) -> tuple[float, float]:
+        if self.transform == "log":
+            return self.scale, self.lower
+        if self.transform == "upperlog":
+            return self.scale, self.upper
+        if self.transform == "logistic":
+            return self.upper - self.lower, self.lower
+        return self.scale, 0.0
+
+    def to_theta(self, p: float) -> float:
+        if self.transform == "log":
+            return math.log((p - self.lower) / self.scale)
+        if self.transform == "upperlog":
+            return math.log((self.upper - p) / self.scale)
+        if self.transform == "logistic":
+            u = (p - self.lower) / (self.upper - self.lower)
+            return math.log(u / (1.0 - u))
+        return p / self.scale
+
+
+def _choose_transform(spec: ParameterSpec, positive: bool, start: float) -> tuple:
+    """(transform, lower, upper, scale) for an unknown starting at `start`."""
+    lo, hi = spec.lower, spec.upper
+    if positive and lo < 0:
+        lo = 0.0
+    tr = spec.transform
+    if tr == "auto":
+        if math.isfinite(lo) and math.isfinite(hi):
+            tr = "logistic"
+        elif math.isfinite(lo):
+            tr = "log"
+        elif math.isfinite(hi):
+            tr = "upperlog"
+        else:
+            tr = "identity"
+    if tr == "log" and not math.isfinite(lo):
+        raise ValueError(f"parameter {spec.name!r}: a log transform needs a lower bound")
+    if tr == "logistic" and not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError(
+            f"parameter {spec.name!r}: a logistic transform needs two bounds"
+        )
+    if not (lo < start < hi) and tr != "identity":
+        raise ValueError(
+            f"parameter {spec.name!r}: start value {start:.6g} is not strictly inside "
+            f"its bounds ({lo:.6g}, {hi:.6g})"
+        )
+    if tr == "identity" and not (lo <= start <= hi):
+        raise ValueError(
+            f"parameter {spec.name!r}: start value {start:.6g} is outside its bounds "
+            f"[{lo:.6g}, {hi:.6g}]"
+        )
+    if tr == "log":
+        scale = start - lo
+    elif tr == "upperlog":
+        scale = hi - start
+    elif tr == "logistic":
+        scale = 1.0
+    else:
+        scale = spec.scale if spec.scale is not None else (abs(start) or 1.0)
+    return tr, lo, hi, float(scale)
+
+
+_STATE_ALIAS = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)")
+
+
+def _state_aliases(system: AbstractSystem) -> dict[str, int]:
+    """`"y0.<name>"` aliases from the state names (the part before units / spaces)."""
+    out = {}
+    for i, s in enumerate(system.state_names()):
+        m = _STATE_ALIAS.match(s.strip())
+        if m:
+            out.setdefault(m.group(1), i)
+    return out
+
+
+def _parse_y0(name: str, system: AbstractSystem, n: int) -> int | None:
+    m = re.fullmatch(r"y0\[(\d+)\]", name)
+    if m:
+        i = int(m.group(1))
+        if i >= n:
+            raise ValueError(
+                f"parameter {name!r}: the state has {n} entries (y0[0]..y0[{n - 1}])"
+            )
+        return i
+    if name.startswith("y0."):
+        aliases = _state_aliases(system)
+        key = name[3:]
+        if key not in aliases:
+            raise ValueError(
+                f"unknown initial-state name {name!r}; known: "
+                f"{['y0.' + a for a in aliases]} or y0[0]..y0[{n - 1}]"
+            )
+        return aliases[key]
+    return None
+
+
+def resolve_parameters(
+    system: AbstractSystem,
+    records: Sequence[FitRecord],
+    free: Sequence[str | ParameterSpec],
+    *,
+    measurements: Sequence[Mapping[str, Any]] | None = None,
+) -> list[tuple[ParameterSpec, str, int, ParamRef | int, str]]:
+    """Resolve free names into (spec, kind, record, ref-or-state-index, display name).
+
+    Raises `ValueError` naming unknown or duplicated names and listing the known ones.
+    """
+    specs = [ParameterSpec(f) if isinstance(f, str) else f for f in free]
+    if not specs:
+        raise ValueError("no free parameters given")
+    seen = set()
+    for s in specs:
+        if s.name in seen:
+            raise ValueError(f"free parameter {s.name!r} given twice")
+        seen.add(s.name)
+    n = len(system.state_names())
+    sys_refs = system.parameter_refs()
+    multi = len(records) > 1
+    out = []
+    for s in specs:
+        base, _, rec_s = s.name.partition("#")
+        rec_ids = range(len(records))
+        if rec_s:
+            if not rec_s.isdigit() or int(rec_s) >= len(records):
+                raise ValueError(
+                    f"parameter {s.name!r}: record suffix #{rec_s} is not one of "
+                    f"#0..#{len(records) - 1}"
+                )
+            rec_ids = [int(rec_s)]
+        if base in sys_refs:
+            if rec_s:
+                raise ValueError(
+                    f"parameter {s.name!r}: system parameters are shared by all records "
+                    f"(no #k suffix)"
+                )
+            out.append((s, "system", -1, sys_refs[base], base))
+            continue
+        i = _parse_y0(base, system, n)
+        if i is not None:
+            for k in rec_ids:
+                out.append((s, "y0", k, i, f"{base}#{k}" if multi else base))
+            continue
+        found = False
+        if measurements is not None:
+            for k in rec_ids:
+                for ch, meas in measurements[k].items():
+                    refs = meas.parameter_refs(
+                        lambda r, k=k, ch=ch: r.measurements[k][ch]
+                    )
+                    if base in refs:
+                        out.append(
+                            (
+                                s,
+                                "measurement",
+                                k,
+                                refs[base],
+                                f"{base}#{k}" if multi else base,
+                            )
+                        )
+                        found = True
+        if not found:
+            meas_names = set()
+            if measurements is not None:
+                for m in measurements:
+                    for meas in m.values():
+                        meas_names |= set(meas.parameter_refs(lambda r: r))
+            raise ValueError(
+                f"unknown free parameter {s.name!r}. System parameters: "
+                f"{sorted(sys_refs)}; measurement parameters: {sorted(meas_names)}; "
+                f"initial state: y0[0]..y0[{n - 1}] or "
+                f"{['y0.' + a for a in _state_aliases(system)]}"
+            )
+    return out
+
+
+def make_unknowns(resolved, root, seg_states, datas) -> tuple[_Unknown, ...]:
+    """Stage: the unknowns of a fit, with their transforms and start values.
+
+    **Arguments:**
+
+    - `resolved`: the output of [`resolve_parameters`][].
+    - `root`: the `_Root` (system, measurement models, initial states) at the start
+      values; the start value of each unknown is read from it.
+    - `seg_states`: per record, the (segments - 1, n) multiple-shooting start states.
+    - `datas`: per record, the `_RecordData` (its `state_scale` scales the segment
+      unknowns).
+
+    **Returns:** the `_Unknown`s: first the named (physical) parameters in the order of
+    `resolved`, then the segment states of every record (kind `"segment"`).
+    """
+    unknowns: list[_Unknown] = []
+    for spec, kind, k, ref, disp in resolved:
+        if kind == "system":
+            where = lambda r, ref=ref: ref.where(r.system)  # noqa: E731
+            index, positive = ref.index, ref.positive
+        elif kind == "measurement":
+            where, index, positive = ref.where, ref.index, ref.positive
+        else:
+            where = lambda r, k=k: r.y0s[k]  # noqa: E731
+            index, positive = (ref,), False
+        leaf = np.asarray(where(root))
+        start = float(leaf[index]) if index else float(leaf.reshape(-1)[0])
+        tr, lo, hi, scale = _choose_transform(spec, positive, start)
+        if kind == "y0" and spec.scale is None and tr == "identity":
+            scale = max(abs(start), 1.0)
+        unknowns.append(
+            _Unknown(
+                name=disp,
+                where=where,
+                index=tuple(index),
+                kind=kind,
+                record=k,
+                transform=tr,
+                lower=lo,
+                upper=hi,
+                start=start,
+                scale=scale,
+                prior_mean=spec.prior_mean,
+                prior_sigma=spec.prior_sigma,
+            )
+        )
+    for k, ss in enumerate(seg_states):
+        unknowns.extend(_segment_unknowns(k, np.asarray(ss), datas[k].state_scale))
+    return tuple(unknowns)
+
+
+def _segment_unknowns(k: int, ss: np.ndarray, state_scale) -> list[_Unknown]:
+    """The multiple-shooting segment start states of record `k` as unknowns
+    (identity transform, scaled by the state's scale)."""
+    sc = np.asarray(state_scale)
+    out = []
+    for j in range(ss.shape[0]):
+        for i in range(ss.shape[1]):
+            out.append(
+                _Unknown(
+                    name=f"seg{j + 1}.y0[{i}]#{k}",
+                    where=lambda r, k=k: r.seg_states[k],
+                    index=(j, i),
+                    kind="segment",
+                    record=k,
+                    transform="identity",
+                    lower=-math.inf,
+                    upper=math.inf,
+                    start=float(ss[j, i]),
+                    scale=float(max(sc[i], 1e-6)),
+                )
+            )
+    return out
