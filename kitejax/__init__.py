@@ -200,4 +200,18 @@ from .identify._uncertainty import (
     coloured_middle,
 )
 
+# validation, predict, recovery, channel-map starter (practice)
+# isort: split
+from .identify._validate import (
+    Validation,
+    fitted_from_summary,
+    fitted_values,
+    format_recovery,
+    holdout_split,
+    truth_comparison,
+    validate,
+    write_validation,
+)
+from .logs._map_template import MapTemplate, map_template, write_map_template
+
 __version__ = "0.1.0"

@@ -185,32 +185,30 @@ def _controls_from_log(log):
     return ControlSchedule.from_series(ch.t, ch.values[:, 0], ch.values[:, 1])
 
 
-def fit_command(args: argparse.Namespace) -> int:
-    """Run `kitejax fit` (see the module docstring); returns the exit code."""
-    from ..config._system_file import load_system
-    from ..identify._fit import FitRecord, ParameterSpec, fit
-    from ..identify._report import format_table, write_report
-    from ..logs._channel_map import find_map, load_log
-
-    log_path = os.fspath(args.log)
-    map_path = args.map
+def load_log_arg(log_path, map_path=None):
+    """(log, map path) of a LOG argument: a CSV or a virtual drop-test folder; the map
+    is found beside the log when `map_path` is None."""
+    log_path = os.fspath(log_path)
     if map_path is None:
         csv = os.path.join(log_path, "log.csv") if os.path.isdir(log_path) else log_path
         if not os.path.exists(csv):
             raise FileNotFoundError(f"flight log {log_path!r} not found")
-        map_path = find_map(csv)
-    log = load_log(log_path, map_path)
-    doc = load_toml(args.system)
-    system = load_system(doc)
-    n = len(system.state_names())
-    table = read_fit_table(doc, n)
+        from ..logs._channel_map import find_map
 
-    free = args.free if args.free else table.get("free")
+        map_path = find_map(csv)
+    from ..logs._channel_map import load_log
+
+    return load_log(log_path, map_path), map_path
+
+
+def _free_specs(system, table, free, system_path):
+    from ..identify._fit import ParameterSpec
+
     if not free:
         names = list(system.parameter_refs())
         raise ValueError(
             f"no free parameters: give --free NAMES... or a [fit] table with "
-            f"free = [...] in {args.system}; system parameters: {names[:40]}"
+            f"free = [...] in {system_path}; system parameters: {names[:40]}"
             + (" ..." if len(names) > 40 else "")
         )
     specs = []
@@ -224,10 +222,17 @@ def fit_command(args: argparse.Namespace) -> int:
     unknown -= set(free)
     if unknown:
         raise ConfigError(
-            f"{args.system}: [fit.bounds]/[fit.priors] name parameters that are not "
+            f"{system_path}: [fit.bounds]/[fit.priors] name parameters that are not "
             f"free: {sorted(unknown)}"
         )
+    return specs
 
+
+def record_start(system, doc, table, log, system_path):
+    """(y0, t0, t1, controls) of a record: `[fit] y0`, else the system file's
+    scenario, else the log's first samples; controls from the log's `control`
+    channel, else the scenario."""
+    n = len(system.state_names())
     scen = None
     y0 = table.get("y0")
     controls = _controls_from_log(log)
@@ -243,33 +248,61 @@ def fit_command(args: argparse.Namespace) -> int:
     if y0 is None:
         raise ValueError(
             f"no initial state: give [fit] y0 = [...] ({n} values: "
-            f"{list(system.state_names())}) in {args.system}"
+            f"{list(system.state_names())}) in {system_path}"
         )
     if controls is None and scen is not None:
         controls = scen[3]
-    if t0 is not None or t1 is not None:
-        lo, hi = log.span()
-        log = log.restrict(lo if t0 is None else t0, hi if t1 is None else t1)
+    return y0, t0, t1, controls
 
-    record = FitRecord(
-        log=log,
-        y0=y0,
-        t0=t0,
-        t1=t1,
-        controls=controls,
-        channels=table.get("channels"),
-        segments=table.get("segments", 1),
-    )
+
+def fit_command(args: argparse.Namespace) -> int:
+    """Run `kitejax fit` (see the module docstring); returns the exit code."""
+    from ..config._system_file import load_system
+    from ..identify._fit import FitRecord, fit
+    from ..identify._report import format_table, write_report
+    from ._validation import after_fit, split_for_validation
+
+    log_paths = args.log if isinstance(args.log, list) else [args.log]
+    loaded = [load_log_arg(p, args.map) for p in log_paths]
+    doc = load_toml(args.system)
+    system = load_system(doc)
+    table = read_fit_table(doc, len(system.state_names()))
+    specs = _free_specs(system, table, args.free or table.get("free"), args.system)
+
+    records, held, inputs = [], [], {"system": args.system}
+    for k, (log_path, (log, map_path)) in enumerate(zip(log_paths, loaded, strict=True)):
+        log, held_log = split_for_validation(log, getattr(args, "validate", None))
+        y0, t0, t1, controls = record_start(system, doc, table, log, args.system)
+        if t0 is not None or t1 is not None:
+            lo, hi = log.span()
+            log = log.restrict(lo if t0 is None else t0, hi if t1 is None else t1)
+        records.append(
+            FitRecord(
+                log=log,
+                y0=y0,
+                t0=t0,
+                t1=t1,
+                controls=controls,
+                channels=table.get("channels"),
+                segments=table.get("segments", 1),
+            )
+        )
+        held.append(held_log)
+        sfx = "" if k == 0 else f"#{k}"
+        inputs[f"log{sfx}"] = log.source or log_path
+        inputs[f"map{sfx}"] = map_path
     quiet = bool(getattr(args, "quiet", False))
     if not quiet:
+        log = records[0].log
         print(
-            f"kitejax fit: {len(free)} free parameters, channels "
-            f"{[c.name for c in log if c.kind != 'control']}, from {log_path}",
+            f"kitejax fit: {len(specs)} free parameters, channels "
+            f"{[c.name for c in log if c.kind != 'control']}, from "
+            f"{', '.join(map(str, log_paths))}",
             file=sys.stderr,
         )
     result = fit(
         system,
-        record,
+        records if len(records) > 1 else records[0],
         specs,
         method=table.get("method", "lm"),
         max_steps=table.get("max_steps", 60),
@@ -280,11 +313,11 @@ def fit_command(args: argparse.Namespace) -> int:
     )
     out = args.out
     if out is None:
-        stem = os.path.basename(os.path.normpath(log_path))
+        stem = os.path.basename(os.path.normpath(log_paths[0]))
         stem = os.path.splitext(stem)[0]
         out = os.path.join("out", f"fit_{stem}")
-    inputs = {"log": log.source or log_path, "map": map_path, "system": args.system}
     paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
     print(format_table(result))
+    paths.update(after_fit(result, args, log_paths, held, out, inputs))
     print(f"wrote {', '.join(sorted(paths.values()))}")
     return 0 if result.converged else 1

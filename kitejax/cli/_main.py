@@ -61,7 +61,11 @@ def _build_parser() -> argparse.ArgumentParser:
     si.add_argument("--no-plot", action="store_true", help="skip the figure")
 
     fi = sub.add_parser("fit", help="fit free parameters to a flight log")
-    fi.add_argument("log", help="flight log (CSV) or virtual drop test folder")
+    fi.add_argument(
+        "log",
+        nargs="+",
+        help="flight log (CSV) or virtual drop test folder; several: a joint fit",
+    )
     fi.add_argument("--system", required=True, help="system file (TOML)")
     fi.add_argument("--free", nargs="+", default=None, help="names of free parameters")
     fi.add_argument("--map", default=None, help="channel map (TOML) for the CSV")
@@ -90,6 +94,14 @@ def _build_parser() -> argparse.ArgumentParser:
     md.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
     md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
+
+    # -- practice verbs and options (kitejax.cli._practice), compilation cache --
+    from ._cache import add_cache_arguments
+    from ._practice import register
+
+    register(sub)
+    for sp in sub.choices.values():
+        add_cache_arguments(sp)
     return p
 
 
@@ -100,7 +112,14 @@ def main(argv: list[str] | None = None) -> int:
     from .._toml import ConfigError
 
     args = _build_parser().parse_args(argv)
+    from ._cache import configure_cache
+    from ._practice import dispatch
+
+    configure_cache(args)
     try:
+        code = dispatch(args.command, args)
+        if code is not None:
+            return int(code)
         if args.command == "fit":
             from ._fit import fit_command
 
@@ -113,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"kitejax: error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"kitejax: error: {e}", file=sys.stderr)
         return 2
 

@@ -39,3 +39,14 @@ from ._virtual import SensorSuite as SensorSuite
 from ._virtual import load_sensors as load_sensors
 from ._virtual import make_virtual_log as make_virtual_log
 from ._virtual import parse_sensors as parse_sensors
+
+# -- validation, predict, recovery (practice) --
+# isort: split
+from ._validate import Validation as Validation
+from ._validate import fitted_from_summary as fitted_from_summary
+from ._validate import fitted_values as fitted_values
+from ._validate import format_recovery as format_recovery
+from ._validate import holdout_split as holdout_split
+from ._validate import truth_comparison as truth_comparison
+from ._validate import validate as validate
+from ._validate import write_validation as write_validation

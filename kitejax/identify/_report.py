@@ -20,6 +20,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from ._fitted import fitted_values
 from ._uncertainty import autocorrelation
 
 __all__ = ["channel_metrics", "fit_summary", "format_table", "write_report"]
@@ -136,6 +137,9 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
         )
     if inputs:
         out["inputs"] = {k: os.fspath(v) for k, v in inputs.items() if v is not None}
+    # Every fitted number (all system parameters, per record t0, y0, calibration), so
+    # that `kitejax predict` rebuilds the fitted model whatever the free names were.
+    out["fitted"] = fitted_values(result)
     return out
 
 

@@ -15,3 +15,8 @@ from ._log_presets import kitepower_map_text as kitepower_map_text
 from ._log_presets import telemega_log as telemega_log
 from ._log_presets import telemega_map_text as telemega_map_text
 from ._log_presets import write_preset_map as write_preset_map
+
+# -- channel-map starter (practice) --
+from ._map_template import MapTemplate as MapTemplate
+from ._map_template import map_template as map_template
+from ._map_template import write_map_template as write_map_template
