@@ -260,10 +260,11 @@ def fit_command(args: argparse.Namespace) -> int:
     from ..config._system_file import load_system
     from ..identify._fit import FitRecord, fit
     from ..identify._report import format_table, write_report
-    from ._validation import after_fit, split_for_validation
+    from ._validation import after_fit, load_truths, split_for_validation
 
     log_paths = args.log if isinstance(args.log, list) else [args.log]
     loaded = [load_log_arg(p, args.map) for p in log_paths]
+    truths = load_truths(args, log_paths)
     doc = load_toml(args.system)
     system = load_system(doc)
     table = read_fit_table(doc, len(system.state_names()))
@@ -318,6 +319,6 @@ def fit_command(args: argparse.Namespace) -> int:
         out = os.path.join("out", f"fit_{stem}")
     paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
     print(format_table(result))
-    paths.update(after_fit(result, args, log_paths, held, out, inputs))
+    paths.update(after_fit(result, args, truths, held, out, inputs))
     print(f"wrote {', '.join(sorted(paths.values()))}")
     return 0 if result.converged else 1

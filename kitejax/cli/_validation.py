@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 
-__all__ = ["after_fit", "split_for_validation"]
+__all__ = ["after_fit", "load_truths", "split_for_validation"]
 
 
 # ----------------------------------------------------------------------------------------
@@ -23,7 +23,8 @@ def split_for_validation(log, span):
     return holdout_split(log, float(span[0]), float(span[1]))
 
 
-def _truths(args, log_paths) -> list:
+def load_truths(args, log_paths) -> list:
+    """Per LOG the parsed truth (`--truth`, else a `truth.json` beside it) or None."""
     given = getattr(args, "truth", None)
     if given is not None and len(given) != len(log_paths):
         raise ValueError(
@@ -50,7 +51,7 @@ def _truths(args, log_paths) -> list:
     return out
 
 
-def after_fit(result, args, log_paths, held, out_dir, inputs) -> dict:
+def after_fit(result, args, truths, held, out_dir, inputs) -> dict:
     """Print and write the recovery (when a truth is known) and the validation (with
     `--validate`); returns the paths written."""
     from .._atomic import atomic_write_text
@@ -62,7 +63,6 @@ def after_fit(result, args, log_paths, held, out_dir, inputs) -> dict:
     )
 
     paths = {}
-    truths = _truths(args, log_paths)
     if any(t is not None for t in truths):
         rows = truth_comparison(result, truths)
         print()

@@ -34,6 +34,7 @@ from .._atomic import atomic_savefig, atomic_write_text, check_not_input
 from ..analysis._simulate import simulate
 from ..logs._flightlog import FlightLog
 from ..systems._base import AbstractSystem
+from ._fit import _bucket
 from ._fitted import fitted_values, record_t0
 from ._measurement import measurement_for
 from ._report import _grid, channel_metrics
@@ -211,6 +212,12 @@ def _set_measurement(meas, values: Mapping[str, float]):
     return meas
 
 
+def _pad(x: np.ndarray):
+    """`x` padded with its last entry to a bucketed length."""
+    n = x.shape[0]
+    return jnp.asarray(np.concatenate([x, np.full(_bucket(n) - n, x[-1], x.dtype)]))
+
+
 def _jump_times(controls):
     """Known discontinuities of the controls, as the fit passes them to the solver."""
     if controls is None or not hasattr(type(controls), "jump_times"):
@@ -299,14 +306,16 @@ def validate(
         else:
             meas.append(measurement_for(c, system))
     union = np.unique(tm_all)
-    idx = [jnp.asarray(np.searchsorted(union, c.model_times)) for c in chans]
-    tms = [jnp.asarray(c.model_times) for c in chans]
+    # Padded to a few sizes per octave (as the fit does), so that records and spans
+    # of similar size share one compilation.
+    idx = [_pad(np.searchsorted(union, c.model_times)) for c in chans]
+    tms = [_pad(c.model_times) for c in chans]
     preds, ok = _predict(
         system,
         jnp.asarray(y0),
         jnp.asarray(float(t0)),
         jnp.asarray(float(union[-1])),
-        jnp.asarray(union),
+        _pad(union),
         controls,
         _jump_times(controls),
         meas,
@@ -319,7 +328,8 @@ def validate(
     ok = bool(ok)
     predictions, residuals, metrics = {}, {}, []
     for c, m, p in zip(chans, meas, preds, strict=True):
-        p = np.asarray(p) if ok else np.full(c.values.shape, np.nan)
+        n = c.values.shape[0]
+        p = np.asarray(p)[:n] if ok else np.full(c.values.shape, np.nan)
         z = np.where(c.valid, c.values, 0.0)
         e = np.asarray(jax.vmap(m.residual)(jnp.asarray(z), jnp.asarray(p)))
         e = np.where(c.valid, e, np.nan)

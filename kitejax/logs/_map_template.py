@@ -137,6 +137,7 @@ _AXES = {
     "rpy": ("roll", "pitch", "yaw"),
 }
 _AXIS_WORDS = {w for axes in _AXES.values() for w in axes}
+_ALL_UNIT_WORDS = {w for words in _UNIT_WORDS.values() for w in words}
 _GYRO = {"gyro", "gyr", "gyroscope", "omega", "angular", "rate", "rates", "w"}
 _ACC = {"acc", "accel", "acceleration", "accelerometer", "a", "imu"}
 _VEL = {"vel", "velocity", "v", "speed"}
@@ -202,13 +203,15 @@ def _read_sample(path: str, delimiter: str | None, comment: str = "#"):
             delimiter = ","
     names = [c.strip() for c in next(csv.reader([header], delimiter=delimiter))]
     data = np.full((len(rows), len(names)), np.nan)
+    parsed = np.zeros(len(names), bool)  # some cell is a number (NaN included)
     for i, row in enumerate(csv.reader(io.StringIO("".join(rows)), delimiter=delimiter)):
         for j, cell in enumerate(row[: len(names)]):
             try:
                 data[i, j] = float(cell)
+                parsed[j] = True
             except ValueError:
                 pass
-    return names, data, delimiter
+    return names, data, parsed, delimiter
 
 
 def _tokens(name: str) -> list[str]:
@@ -270,6 +273,8 @@ def _split_axis(toks: list[str]) -> tuple[list[str], str | None]:
     """(base tokens, axis word): `gyro_x` -> (['gyro'], 'x'), `vx` -> (['v'], 'x')."""
     if not toks:
         return toks, None
+    if len(toks) >= 2 and toks[-2] in _AXIS_WORDS and toks[-1] in _ALL_UNIT_WORDS:
+        toks = toks[:-1]  # gyro_x_dps, acc_x_mss
     last = toks[-1]
     if (
         last in ("rate", "rates")
@@ -341,10 +346,11 @@ def _units(names, data, cols, kind, fixed=None):
 
 
 class _Guesser:
-    def __init__(self, names, data):
+    def __init__(self, names, data, parsed):
         self.names, self.data = names, data
         self.toks = [_strip(n) for n in names]
         self.numeric = [bool(np.any(np.isfinite(data[:, j]))) for j in range(len(names))]
+        self.parsed = [bool(x) for x in parsed]
         self.used: set[int] = set()
         self.chans: list[_Chan] = []
         self.meta: dict = {}
@@ -437,7 +443,7 @@ class _Guesser:
     def vectors(self):
         groups: dict[tuple, dict[str, int]] = {}
         for j, t in enumerate(self.toks):
-            if j in self.used or not self.numeric[j]:
+            if j in self.used or not self.parsed[j]:
                 continue
             base, axis = _split_axis(t)
             if axis is not None:
@@ -514,7 +520,7 @@ class _Guesser:
 
     def scalars(self):
         for j, t in enumerate(self.toks):
-            if j in self.used or not self.numeric[j] or not t:
+            if j in self.used or not self.parsed[j] or not t:
                 continue
             s = set(t)
             if s & {"pressure", "press", "pstatic"} or t == ["baro", "p"]:
@@ -559,8 +565,8 @@ def map_template(
     path = os.fspath(csv_path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"CSV log {path!r} not found")
-    names, data, delim = _read_sample(path, delimiter)
-    g = _Guesser(names, data)
+    names, data, parsed, delim = _read_sample(path, delimiter)
+    g = _Guesser(names, data, parsed)
     tcol, tunit, tnote = g.time()
     g.lla()
     g.vectors()
