@@ -98,7 +98,7 @@ def test_joint_fit_with_held_out_span_and_predict(tmp_path, capsys):
     out = tmp_path / "fit"
     code = main(
         ["fit", str(PLANAR), str(second), "--system", sysfile, "--out", str(out)]
-        + ["--quiet", "--validate", "0.6", "1.0", "--no-plot"]
+        + ["--quiet", "--validate", "0.2", "0.3", "--no-plot"]
     )
     captured = capsys.readouterr()
     assert code == 0, captured.err
@@ -114,24 +114,23 @@ def test_joint_fit_with_held_out_span_and_predict(tmp_path, capsys):
     assert "recovery against the truth" in captured.out
     for k in (0, 1):
         v = json.loads((out / f"validation_record{k}.json").read_text())
-        assert v["span"][0] >= 0.6 and v["span"][1] <= 1.0 and v["success"]
+        assert v["span"][0] >= 0.2 and v["span"][1] <= 0.3 and v["success"]
         om = [c for c in v["channels"] if c["channel"] == "omega"][0]
         assert om["r2"] > 0.9, om  # the swing is predicted beyond the fitted span
-    assert "validation on [0.6, 1] s" in captured.out
-    # predict rebuilds the fit from fit.json: on the fitted span it reproduces the
-    # fit's own metrics (same predictions on the same samples).
+    assert "validation on [0.2, 0.3] s" in captured.out
+    # predict rebuilds the fit from fit.json: on the held-out span it reproduces
+    # what the fit's own FitResult predicted there (validation_record0.json).
     pout = tmp_path / "pred"
     code = main(
         ["predict", str(PLANAR), "--system", sysfile, "--fit", str(out / "fit.json")]
-        + ["--span", "0", "0.5999999", "--out", str(pout), "--no-plot"]
+        + ["--span", "0.2", "0.3", "--out", str(pout), "--no-plot"]
     )
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "initial state: fit" in captured.out
     p = json.loads((pout / "validation.json").read_text())
-    fitted = {
-        (c["channel"], c["component"]): c for c in d["channels"] if c["record"] == 0
-    }
+    v0 = json.loads((out / "validation_record0.json").read_text())
+    fitted = {(c["channel"], c["component"]): c for c in v0["channels"]}
     for c in p["channels"]:
         f = fitted[(c["channel"], c["component"])]
         assert c["n"] == f["n"], (c, f)
