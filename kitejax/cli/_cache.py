@@ -60,34 +60,63 @@ def add_cache_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def configure_cache(args: argparse.Namespace) -> str | None:
+def configure_cache(args: argparse.Namespace):
     """Switch JAX's persistent compilation cache on (before anything is compiled).
 
-    **Returns:** the cache folder, or None when `--no-cache` was given.
+    **Returns:** `(folder or None when --no-cache, restore)`: calling `restore()` puts
+    the JAX settings and equinox's error mode back as they were (the CLI does so when
+    a command returns, so that an in-process caller such as a test keeps its own
+    settings for what it traces afterwards).
     """
     import jax
 
+    before = {
+        k: getattr(jax.config, k)
+        for k in (
+            "jax_compilation_cache_dir",
+            "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes",
+        )
+    }
+
+    def restore_jax():
+        for k, v in before.items():
+            jax.config.update(k, v)
+
     if getattr(args, "no_cache", False):
         jax.config.update("jax_compilation_cache_dir", None)
-        return None
+        return None, restore_jax
     path = cache_dir(getattr(args, "cache_dir", None))
     os.makedirs(path, exist_ok=True)
-    _errors_as_nan()
+    restore_errors = _errors_as_nan()
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
+
+    def restore():
+        restore_jax()
+        restore_errors()
+
+    return path, restore
 
 
-def _errors_as_nan() -> None:
+def _errors_as_nan():
     """equinox's runtime checks as NaN, not host callbacks (cacheable), unless the
-    environment chose an `EQX_ON_ERROR` mode."""
+    environment chose an `EQX_ON_ERROR` mode. Returns a function undoing it."""
     if "EQX_ON_ERROR" in os.environ:
-        return
+        return lambda: None
     os.environ["EQX_ON_ERROR"] = "nan"
     try:  # equinox reads the variable at import; the CLI imports it first
         import equinox._errors as errors
     except ImportError:  # pragma: no cover - other equinox layout
-        return
-    if getattr(errors, "EQX_ON_ERROR", None) == "raise":
+        errors = None
+    old = getattr(errors, "EQX_ON_ERROR", None)
+    if old == "raise":
         errors.EQX_ON_ERROR = "nan"
+
+    def restore():
+        os.environ.pop("EQX_ON_ERROR", None)
+        if old is not None:
+            errors.EQX_ON_ERROR = old
+
+    return restore

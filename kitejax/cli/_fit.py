@@ -1,5 +1,9 @@
-"""`kitejax fit LOG --system FILE [--free NAMES...] [--map MAP.toml] [--out DIR]
-[--start given|equation-error] [--horizons T...]`.
+"""`kitejax fit LOG [LOG...] --system FILE [--free NAMES...] [--map MAP.toml] [--out DIR]
+[--start given|equation-error] [--horizons T...] [--validate T0 T1] [--truth FILE...]`.
+
+Several LOGs make a joint fit (shared system parameters; per record initial state and
+sensor calibration, names `"...#k"`). `--validate` and `--truth` are described in
+`kitejax.cli._validation`.
 
 Defaults that work:
 

@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     from ._cache import configure_cache
     from ._practice import dispatch
 
-    configure_cache(args)
+    _, restore = configure_cache(args)
     try:
         code = dispatch(args.command, args)
         if code is not None:
@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"kitejax: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        restore()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -213,3 +213,22 @@ def test_map_template_cli(tmp_path, capsys):
     assert main(["map-template", str(csv), "--force", "--out", str(written)]) == 0
     assert main(["map-template", str(tmp_path / "missing.csv")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_in_process_main_restores_error_mode(tmp_path, capsys):
+    """The cache switches equinox's checks to NaN for the command only: an in-process
+    caller (these tests) gets raising checks back for what it traces afterwards."""
+    import equinox as eqx
+    import equinox._errors as errors
+    import jax
+    import jax.numpy as jnp
+
+    before = (errors.EQX_ON_ERROR, os.environ.get("EQX_ON_ERROR"))
+    csv = tmp_path / "a.csv"
+    csv.write_text("time,baro_m\n0,1\n1,2\n")
+    assert main(["map-template", str(csv), "--cache-dir", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+    assert (errors.EQX_ON_ERROR, os.environ.get("EQX_ON_ERROR")) == before
+    f = jax.jit(lambda x: eqx.error_if(x, x > 0, "positive"))
+    with pytest.raises(Exception, match="positive"):
+        jax.block_until_ready(f(jnp.asarray(1.0)))
