@@ -1,5 +1,6 @@
 import os
 import pathlib
+import tempfile
 
 import jax
 import matplotlib
@@ -27,3 +28,6 @@ def repo_root():
 
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# In-process CLI calls use JAX's persistent compilation cache: keep it out of the
+# user's ~/.cache during tests (one fresh folder per test process).
+os.environ.setdefault("KITEJAX_CACHE_DIR", tempfile.mkdtemp(prefix="kitejax-test-cache-"))
