@@ -25,12 +25,16 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from kitejax._atomic import atomic_write_text  # noqa: E402
-from kitejax.cli._main import main as cli  # noqa: E402
-from kitejax.config._system_file import load_system  # noqa: E402
-from kitejax.identify._fit import FitRecord, fit  # noqa: E402
-from kitejax.identify._report import format_table, write_report  # noqa: E402
-from kitejax.logs._channel_map import load_log  # noqa: E402
+from kitejax import (  # noqa: E402
+    FitRecord,
+    atomic_write_text,  # noqa: E402
+    fit,
+    format_table,
+    load_log,  # noqa: E402
+    load_system,  # noqa: E402
+    write_report,
+)
+from kitejax.cli import main as cli  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BUNDLED = os.path.join(ROOT, "data", "virtual", "planar_seed001")

@@ -31,10 +31,15 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import kitejax  # noqa: E402
-from kitejax.identify._fit import FitRecord, ParameterSpec, fit  # noqa: E402
-from kitejax.identify._report import format_table, write_report  # noqa: E402
-from kitejax.logs._log_presets import telemega_log  # noqa: E402
-from kitejax.physics._atmosphere import ISA  # noqa: E402
+from kitejax import (  # noqa: E402
+    ISA,  # noqa: E402
+    FitRecord,
+    ParameterSpec,
+    fit,
+    format_table,
+    telemega_log,  # noqa: E402
+    write_report,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CSV = os.path.join(

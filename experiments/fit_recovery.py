@@ -31,11 +31,15 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from kitejax._atomic import atomic_write_text  # noqa: E402
-from kitejax.config._system_file import load_system  # noqa: E402
-from kitejax.identify._fit import FitRecord, fit  # noqa: E402
-from kitejax.identify._report import format_table, write_report  # noqa: E402
-from kitejax.logs._channel_map import load_log  # noqa: E402
+from kitejax import (  # noqa: E402
+    FitRecord,
+    atomic_write_text,  # noqa: E402
+    fit,
+    format_table,
+    load_log,  # noqa: E402
+    load_system,  # noqa: E402
+    write_report,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data", "virtual", "canopy_drop_60s")
@@ -102,15 +106,14 @@ def truth_values(names, truth, y0_true, system):
 
 
 def known_controls(system, folder: str):
-    from kitejax._toml import load_toml
-    from kitejax.cli._virtual import scenario_from_doc
+    from kitejax import load_toml, scenario_from_doc
 
     return scenario_from_doc(system, load_toml(os.path.join(folder, "system.toml")))[3]
 
 
 def regenerate(seed: int, folder: str) -> str:
     """Re-run the bundled folder's make-drop command with another seed into `folder`."""
-    from kitejax.cli._main import main as cli
+    from kitejax.cli import main as cli
 
     readme = open(os.path.join(DATA, "README.md")).read()
     m = re.search(r"kitejax make-drop [^\n`]+", readme)

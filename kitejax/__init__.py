@@ -214,4 +214,8 @@ from .identify._validate import (
 )
 from .logs._map_template import MapTemplate, map_template, write_map_template
 
+# the scenario (initial state, controls, end time) a system file describes
+# isort: split
+from .cli._virtual import scenario_from_doc
+
 __version__ = "0.1.0"

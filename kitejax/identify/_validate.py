@@ -34,9 +34,9 @@ from .._atomic import atomic_savefig, atomic_write_text, check_not_input
 from ..analysis._simulate import simulate
 from ..logs._flightlog import FlightLog
 from ..systems._base import AbstractSystem
-from ._fit import _bucket
 from ._fitted import fitted_values, record_t0
 from ._measurement import measurement_for
+from ._records import _bucket
 from ._report import _grid, channel_metrics
 
 __all__ = [
