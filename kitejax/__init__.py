@@ -200,4 +200,26 @@ from .identify._uncertainty import (
     coloured_middle,
 )
 
+# --- Monte Carlo and sensitivities (issue 11) ---
+# isort: split
+from .analysis._montecarlo import (
+    MonteCarloResult,
+    footprint_ellipses,
+    run_montecarlo,
+    summarise_montecarlo,
+)
+from .analysis._quantities import quantities, quantity_names
+from .analysis._release import apply_release, release_names
+from .analysis._sampling import (
+    Design,
+    LogNormal,
+    Normal,
+    TruncatedNormal,
+    Uniform,
+    Variable,
+    correlation_matrix,
+    process_slice,
+    sample_design,
+)
+
 __version__ = "0.1.0"

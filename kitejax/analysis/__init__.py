@@ -17,5 +17,24 @@ from ._linearise import mode_table as mode_table
 from ._linearise import modes as modes
 from ._linearise import state_layout as state_layout
 from ._linearise import trim as trim
+
+# --- Monte Carlo and sensitivities (issue 11) ---
+from ._montecarlo import MonteCarloResult as MonteCarloResult
+from ._montecarlo import footprint_ellipses as footprint_ellipses
+from ._montecarlo import run_montecarlo as run_montecarlo
+from ._montecarlo import summarise_montecarlo as summarise_montecarlo
+from ._quantities import quantities as quantities
+from ._quantities import quantity_names as quantity_names
+from ._release import apply_release as apply_release
+from ._release import release_names as release_names
+from ._sampling import Design as Design
+from ._sampling import LogNormal as LogNormal
+from ._sampling import Normal as Normal
+from ._sampling import TruncatedNormal as TruncatedNormal
+from ._sampling import Uniform as Uniform
+from ._sampling import Variable as Variable
+from ._sampling import correlation_matrix as correlation_matrix
+from ._sampling import process_slice as process_slice
+from ._sampling import sample_design as sample_design
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
