@@ -90,7 +90,33 @@ def _build_parser() -> argparse.ArgumentParser:
     md.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
     md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
+    _add_study_parsers(sub)
     return p
+
+
+# --- Monte Carlo and sensitivity studies (issue 11) ---
+def _add_study_parsers(sub) -> None:
+    mc = sub.add_parser("montecarlo", help="Monte Carlo of a system file's [montecarlo]")
+    mc.add_argument("file", help="system file with [montecarlo] (or a file naming one)")
+    mc.add_argument("--samples", type=int, default=None, help="members (default: file)")
+    mc.add_argument("--out", required=True, help="output folder")
+    mc.add_argument("--seed", type=int, default=None, help="seed (default: file)")
+    mc.add_argument("--chunk-size", type=int, default=None, help="members per call")
+    mc.add_argument("--no-plot", action="store_true", help="skip the figures")
+    mc.add_argument("--quiet", action="store_true", help="no progress bar")
+    se = sub.add_parser("sensitivity", help="local and Sobol sensitivities")
+    se.add_argument("file", help="system file with [sensitivity] (or a file naming one)")
+    se.add_argument("--out", required=True, help="output folder")
+    se.add_argument("--samples", type=int, default=None, help="Sobol base samples")
+    se.add_argument("--seed", type=int, default=None, help="seed (default: file)")
+    se.add_argument("--no-plot", action="store_true", help="skip the figures")
+    se.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+STUDY_COMMANDS = {
+    "montecarlo": "kitejax.cli._montecarlo:montecarlo_command",
+    "sensitivity": "kitejax.cli._sensitivity:sensitivity_command",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
             from ._virtual import make_drop_command
 
             return int(make_drop_command(args) or 0)
+        if args.command in STUDY_COMMANDS:
+            module, func = STUDY_COMMANDS[args.command].split(":")
+            return int(getattr(importlib.import_module(module), func)(args) or 0)
         return _system_command(args.command, args)
     except ConfigError as e:
         print(f"kitejax: error: {e}", file=sys.stderr)

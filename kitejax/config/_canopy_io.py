@@ -1,7 +1,8 @@
 """System files of kind `canopy-payload` (a 6-DOF canopy with payload).
 
 Tables (all keys checked; unknown keys and tables are errors naming file:line; a
-top-level `[fit]` table is reserved for the identification module and skipped):
+top-level `[fit]` table is reserved for the identification module and skipped, as are
+`[montecarlo]` and `[sensitivity]`, read by `kitejax.config._montecarlo`):
 
 ```toml
 [system]
@@ -95,7 +96,8 @@ from ..systems._canopy import G0, CanopyPayload, canopy_initial_state
 __all__ = ["CanopyCase", "from_toml", "load_case"]
 
 _TOP = {"system", "canopy", "payload", "apparent_mass", "aero", "atmosphere", "wind",
-        "initial", "controls", "simulate", "trim", "fit"}  # fmt: skip
+        "initial", "controls", "simulate", "trim", "fit",
+        "montecarlo", "sensitivity"}  # fmt: skip
 
 
 def _wrap(sec: Section, key: str | None, fn, *args, **kwargs):

@@ -51,6 +51,8 @@ _ALLOWED_TABLES = (
     "initial",
     "simulation",
     "fit",
+    "montecarlo",  # studies, read by kitejax.config._montecarlo / _sensitivity
+    "sensitivity",
 )
 
 # Per-key checks shared by both forms: (positive, nonnegative).
