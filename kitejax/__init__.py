@@ -209,7 +209,7 @@ from .analysis._montecarlo import (
     summarise_montecarlo,
 )
 from .analysis._quantities import quantities, quantity_names
-from .analysis._release import apply_release, release_names
+from .analysis._release import apply_release, release_names, release_values
 from .analysis._sampling import (
     Design,
     LogNormal,
@@ -220,6 +220,19 @@ from .analysis._sampling import (
     correlation_matrix,
     process_slice,
     sample_design,
+)
+from .analysis._sensitivity import (
+    LocalSensitivity,
+    local_sensitivities,
+    nominal_values,
+    tornado,
+)
+from .analysis._sobol import (
+    SobolIndices,
+    saltelli_design,
+    sobol,
+    sobol_indices,
+    sobol_montecarlo,
 )
 
 __version__ = "0.1.0"

@@ -27,6 +27,7 @@ from ._quantities import quantities as quantities
 from ._quantities import quantity_names as quantity_names
 from ._release import apply_release as apply_release
 from ._release import release_names as release_names
+from ._release import release_values as release_values
 from ._sampling import Design as Design
 from ._sampling import LogNormal as LogNormal
 from ._sampling import Normal as Normal
@@ -36,5 +37,14 @@ from ._sampling import Variable as Variable
 from ._sampling import correlation_matrix as correlation_matrix
 from ._sampling import process_slice as process_slice
 from ._sampling import sample_design as sample_design
+from ._sensitivity import LocalSensitivity as LocalSensitivity
+from ._sensitivity import local_sensitivities as local_sensitivities
+from ._sensitivity import nominal_values as nominal_values
+from ._sensitivity import tornado as tornado
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
+from ._sobol import SobolIndices as SobolIndices
+from ._sobol import saltelli_design as saltelli_design
+from ._sobol import sobol as sobol
+from ._sobol import sobol_indices as sobol_indices
+from ._sobol import sobol_montecarlo as sobol_montecarlo

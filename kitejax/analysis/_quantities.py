@@ -9,9 +9,9 @@ parameters where the quantity is:
 - means and amplitudes are weighted sums over the saved points;
 - peaks are maxima over the saved points (and the end point). With `smooth=True` they
   are the log-sum-exp smooth maximum `m + tau log sum_i w_i exp((x_i - m) / tau)`,
-  `tau = smooth_rel |m|` (`m` the plain maximum, held constant under differentiation),
-  which lies within `tau log(points)` above the plain maximum and has a gradient that
-  averages the near-maximal points instead of jumping between them.
+  `tau = smooth_rel |m|` (`m` the plain maximum), which lies within `tau log(points)`
+  above the plain maximum and has a gradient that averages the near-maximal points
+  instead of jumping between them.
 
 Peaks and amplitudes are sampled at the saved times: use enough save points (the
 [`simulate`][] default is 201) to resolve the oscillations.
@@ -62,10 +62,13 @@ def quantity_names(system: AbstractSystem) -> tuple[str, ...]:
 def _peak(x, w, smooth: bool, smooth_rel: float):
     """Max of `x` over the points with `w > 0` (plain or log-sum-exp smooth)."""
     masked = jnp.where(w > 0, x, -jnp.inf)
-    m = jax.lax.stop_gradient(jnp.max(masked))
+    peak = jnp.max(masked)
     if not smooth:
-        return jnp.max(masked)
-    tau = smooth_rel * jnp.maximum(jnp.abs(m), 1e-12)
+        return peak
+    # The shift m cancels exactly (held constant for stability); the temperature
+    # follows the plain peak, so derivatives are those of the function evaluated.
+    m = jax.lax.stop_gradient(peak)
+    tau = smooth_rel * jnp.maximum(jnp.abs(peak), 1e-12)
     z = jnp.where(w > 0, (x - m) / tau, -jnp.inf)
     return m + tau * jnp.log(jnp.sum(jnp.exp(z)))
 

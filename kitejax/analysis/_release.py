@@ -23,7 +23,7 @@ from ..systems._base import AbstractSystem
 from ..systems._canopy import CanopyPayload, canopy_initial_state
 from ..systems._planar import PlanarParachuteLoad
 
-__all__ = ["RELEASE_PREFIX", "apply_release", "release_names"]
+__all__ = ["RELEASE_PREFIX", "apply_release", "release_names", "release_values"]
 
 RELEASE_PREFIX = "release."
 _CANOPY = ("altitude", "x_N", "y_E", "theta_deg", "gamma_deg", "phi_deg", "speed",
@@ -110,3 +110,42 @@ def apply_release(system: AbstractSystem, y0, names: Sequence[str], values):
     if isinstance(system, CanopyPayload):
         return _canopy_release(y0, given)
     return _planar_release(system, y0, given)
+
+
+def _canopy_values(y0):
+    q = y0[3:7] / jnp.linalg.norm(y0[3:7])
+    th, ga, ph = seed_angles_from_quat(q)
+    v_ned = quat_to_dcm(q) @ y0[7:10]
+    return {
+        "altitude": -y0[2], "x_N": y0[0], "y_E": y0[1],
+        "theta_deg": jnp.rad2deg(th), "gamma_deg": jnp.rad2deg(ga),
+        "phi_deg": jnp.rad2deg(ph), "speed": jnp.linalg.norm(v_ned),
+        "p": y0[10], "q": y0[11], "r": y0[12],
+    }  # fmt: skip
+
+
+def _planar_values(system, y0):
+    vx, vy, w, theta = y0[0], y0[1], y0[2], y0[3]
+    alpha = jnp.arctan2(-vy, vx)
+    return {
+        "alpha_deg": jnp.rad2deg(alpha),
+        "beta_deg": jnp.rad2deg(theta - alpha),
+        "theta_rate_deg": jnp.rad2deg(w),
+        "speed_ratio": jnp.sqrt(vx**2 + vy**2) / system.v0(),
+    }
+
+
+def release_values(system: AbstractSystem, y0, names: Sequence[str]):
+    """The named release conditions of a state (the inverse of [`apply_release`][]).
+
+    **Returns:** an array of shape `(len(names),)`.
+    """
+    check_release_names(system, names)
+    if not names:
+        return jnp.zeros((0,))
+    y0 = jnp.asarray(y0, dtype=float)
+    if isinstance(system, CanopyPayload):
+        vals = _canopy_values(y0)
+    else:
+        vals = _planar_values(system, y0)
+    return jnp.stack([vals[n[len(RELEASE_PREFIX) :]] for n in names])
