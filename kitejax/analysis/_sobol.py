@@ -99,6 +99,10 @@ def saltelli_design(variables: Sequence[Variable], n: int, seed: int) -> Design:
 
 def _estimate(fA, fB, fAB):
     """S1 and ST for arrays `(n, q)`, `(n, q)`, `(k, n, q)`."""
+    # Centring leaves the estimators' expectations unchanged and removes the
+    # variance that a large mean adds to mean(f(B) (f(AB_i) - f(A))).
+    mu = np.mean(np.concatenate([fA, fB]), axis=0)
+    fA, fB, fAB = fA - mu, fB - mu, fAB - mu
     V = np.var(np.concatenate([fA, fB]), axis=0)
     V = np.where(V > 0, V, np.nan)
     S1 = np.mean(fB[None] * (fAB - fA[None]), axis=1) / V

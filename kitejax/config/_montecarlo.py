@@ -110,7 +110,7 @@ class _VariableSection(Section):
         return self.doc.error(f"variable {var!r}{where}: {message}", table, var)
 
 
-def _system_doc(doc: TomlDoc, table: str) -> TomlDoc:
+def system_doc(doc: TomlDoc, table: str) -> TomlDoc:
     """The system file: this document, or the one `[table] system` names."""
     if "system" in doc.data and isinstance(doc.data["system"], dict):
         return doc
@@ -250,7 +250,7 @@ def load_montecarlo(path: str | os.PathLike | TomlDoc) -> MonteCarloConfig:
     doc = path if isinstance(path, TomlDoc) else load_toml(path)
     if "montecarlo" not in doc.data:
         raise doc.error("no [montecarlo] table in this file")
-    sys_doc = _system_doc(doc, "montecarlo")
+    sys_doc = system_doc(doc, "montecarlo")
     case = load_run_case(sys_doc)
     sec = doc.section("montecarlo")
     if sys_doc is not doc:
