@@ -122,6 +122,20 @@ def system_doc(doc: TomlDoc, table: str) -> TomlDoc:
     return load_toml(path)
 
 
+def open_study(path: str | os.PathLike | TomlDoc, table: str):
+    """`(doc, run case, section)` of a study table (`[montecarlo]`, `[sensitivity]`)
+    in a system file or in a file naming its system file."""
+    doc = path if isinstance(path, TomlDoc) else load_toml(path)
+    if table not in doc.data:
+        raise doc.error(f"no [{table}] table in this file")
+    sys_doc = system_doc(doc, table)
+    case = load_run_case(sys_doc)
+    sec = doc.section(table)
+    if sys_doc is not doc:
+        sec.get_str("system")
+    return doc, case, sec
+
+
 def load_run_case(doc: TomlDoc) -> RunCase:
     """The nominal run of a system file (either kind).
 
@@ -247,14 +261,7 @@ def load_montecarlo(path: str | os.PathLike | TomlDoc) -> MonteCarloConfig:
     file, line, variable and key of any unknown distribution, bad parameter (e.g.
     `sigma <= 0`), unknown parameter name or correlation outside [-1, 1].
     """
-    doc = path if isinstance(path, TomlDoc) else load_toml(path)
-    if "montecarlo" not in doc.data:
-        raise doc.error("no [montecarlo] table in this file")
-    sys_doc = system_doc(doc, "montecarlo")
-    case = load_run_case(sys_doc)
-    sec = doc.section("montecarlo")
-    if sys_doc is not doc:
-        sec.get_str("system")
+    doc, case, sec = open_study(path, "montecarlo")
     samples = sec.get_int("samples", 1000, minimum=1)
     seed = sec.get_int("seed", 0, minimum=0)
     chunk = sec.get_int("chunk_size", 250, minimum=1)

@@ -28,14 +28,13 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from .._toml import TomlDoc, load_toml
+from .._toml import TomlDoc
 from ..analysis._quantities import quantity_names
 from ._montecarlo import (
     RunCase,
     apply_run_overrides,
     check_names,
-    load_run_case,
-    system_doc,
+    open_study,
 )
 
 __all__ = ["SensitivityConfig", "load_sensitivity"]
@@ -64,14 +63,7 @@ def load_sensitivity(path: str | os.PathLike | TomlDoc) -> SensitivityConfig:
     **Raises:** [`ConfigError`][] naming file, line and key for unknown names,
     ranges that are not `[low, high]` with `low < high`, unknown quantities.
     """
-    doc = path if isinstance(path, TomlDoc) else load_toml(path)
-    if "sensitivity" not in doc.data:
-        raise doc.error("no [sensitivity] table in this file")
-    sys_doc = system_doc(doc, "sensitivity")
-    case = load_run_case(sys_doc)
-    sec = doc.section("sensitivity")
-    if sys_doc is not doc:
-        sec.get_str("system")
+    doc, case, sec = open_study(path, "sensitivity")
     samples = sec.get_int("samples", 64, minimum=0)
     if samples == 1:
         raise sec.error("samples must be 0 (no Sobol indices) or >= 2", "samples")
