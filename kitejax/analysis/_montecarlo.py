@@ -12,7 +12,18 @@ statistic of no members is `None`.
 Several processes (`jax.distributed`): with `split_processes=True` each process runs
 its contiguous slice of the design ([`process_slice`][]) and the per-member results
 are gathered on every process (`multihost_utils.process_allgather`), so all of them
-return the same result as one process running the whole design.
+return the same result as one process running the whole design. Start JAX's runtime
+in every process *before importing kitejax* (importing it already runs small JAX
+computations, after which `jax.distributed.initialize` refuses):
+
+    import jax
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts
+    jax.distributed.initialize("10.0.0.1:12355", num_processes=2, process_id=0)
+    import kitejax as kj   # then run_montecarlo(..., split_processes=True)
+
+On a SLURM cluster (`srun --ntasks=N python script.py`), `jax.distributed.initialize()`
+without arguments reads the coordinator, process count and index from the job's
+environment (`SLURM_STEP_NODELIST`, `SLURM_NTASKS`, `SLURM_PROCID`, ...).
 """
 
 from __future__ import annotations
@@ -213,6 +224,9 @@ def run_montecarlo(
     """
     n = design.values.shape[0]
     if split_processes and jax.process_count() > 1:
+        # `simulate_ensemble` shards over `jax.devices()`, which spans every process
+        # here: each process runs its slice on its own devices instead.
+        simulate_kwargs.setdefault("shard", False)
         sl = process_slice(n, jax.process_index(), jax.process_count())
         local = _run_local(system, y0, design.take(sl), t0, t1, controls, chunk_size,
                            progress and jax.process_index() == 0,
