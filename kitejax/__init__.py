@@ -234,5 +234,12 @@ from .analysis._sobol import (
     sobol_indices,
     sobol_montecarlo,
 )
+from .config._montecarlo import (
+    MonteCarloConfig,
+    RunCase,
+    load_montecarlo,
+    load_run_case,
+)
+from .config._sensitivity import SensitivityConfig, load_sensitivity
 
 __version__ = "0.1.0"

@@ -118,3 +118,26 @@ def test_canopy_footprint(repo_root):
     assert fp["downrange"]["mean"] == pytest.approx(np.hypot(*P.mean(0)), rel=1e-12)
     assert abs(fp["crossrange"]["mean"]) < 1e-9
     assert 1.0 < s["quantities"]["load_factor_peak"]["min"] < 3.0
+
+
+@pytest.mark.parametrize("kind", ["canopy", "planar"])
+def test_release_round_trip(kind):
+    if kind == "canopy":
+        system = kj.load_system(ROOT / "data" / "systems" / "canopy_payload_mc.toml")
+        y0 = kj.canopy_initial_state((5.0, -3.0, -900.0), seed_angles=(0.2, -0.1, 0.05),
+                                     velocity_ned=(1.0, 8.0, 6.0))  # fmt: skip
+        new = {"release.altitude": 750.0, "release.theta_deg": -12.0,
+               "release.phi_deg": 7.0, "release.speed": 4.0, "release.q": 0.3}  # fmt: skip
+    else:
+        system = kj.load_system(ROOT / PLANAR)
+        y0 = system.initial_state(0.2, 0.1, 0.05)
+        new = {"release.alpha_deg": 14.0, "release.beta_deg": -3.0,
+               "release.speed_ratio": 1.2}  # fmt: skip
+    names = list(kj.release_names(system))
+    v0 = np.asarray(kj.release_values(system, y0, names))
+    np.testing.assert_allclose(kj.apply_release(system, y0, names, v0), y0, atol=1e-12)
+    y1 = kj.apply_release(system, y0, list(new), jnp.array(list(new.values())))
+    v1 = dict(zip(names, np.asarray(kj.release_values(system, y1, names)), strict=True))
+    for n in names:  # the named entries take their new values, the others are kept
+        want = new.get(n, v0[names.index(n)])
+        np.testing.assert_allclose(v1[n], want, atol=1e-10, err_msg=n)
