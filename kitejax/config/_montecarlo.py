@@ -100,14 +100,18 @@ class MonteCarloConfig:
     path: str
 
 
+@dataclasses.dataclass
 class _VariableSection(Section):
-    """An inline variable table whose errors point at the variable's line."""
+    """An inline variable table whose errors point at the variable's line in its
+    parent table (`name`) and name the variable."""
+
+    variable: str = ""
 
     def error(self, message: str, key: str | None = None) -> ConfigError:
         where = f" key '{key}'" if key else ""
-        var = self.name.rsplit("\x00", 1)[-1]
-        table = self.name.split("\x00", 1)[0]
-        return self.doc.error(f"variable {var!r}{where}: {message}", table, var)
+        return self.doc.error(
+            f"variable {self.variable!r}{where}: {message}", self.name, self.variable
+        )
 
 
 def system_doc(doc: TomlDoc, table: str) -> TomlDoc:
@@ -199,7 +203,7 @@ def _variable(doc: TomlDoc, table: str, name: str, spec: Any) -> Variable:
             table,
             name,
         )
-    sec = _VariableSection(doc, f"{table}\x00{name}", spec)
+    sec = _VariableSection(doc, table, spec, variable=name)
     kind = sec.get_str("distribution", choices=set(DISTRIBUTIONS))
     cls, required, optional = DISTRIBUTIONS[kind]
     kw = {k: sec.get_float(k) for k in required}
@@ -207,16 +211,12 @@ def _variable(doc: TomlDoc, table: str, name: str, spec: Any) -> Variable:
         if k in sec:
             kw[k] = sec.get_float(k)
     sec.finish()
-    if kind == "truncated-normal" and not optional_given(kw):
+    if kind == "truncated-normal" and "low" not in kw and "high" not in kw:
         raise sec.error("truncated-normal needs low and/or high")
     try:
         return Variable(name, cls(**kw))
     except ValueError as e:
         raise sec.error(str(e).split(": ", 1)[-1]) from None
-
-
-def optional_given(kw: dict) -> bool:
-    return "low" in kw or "high" in kw
 
 
 def _correlations(sec: Section, names) -> dict[tuple[str, str], float]:
