@@ -7,6 +7,7 @@ import math
 import pathlib
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -105,6 +106,47 @@ def test_canopy_landing_point_against_fd():
     assert np.all(np.abs(res.jacobian - J_fd) <= 10 * err + 1e-6 * np.abs(J_fd) + 1e-8)
     # More drag: longer flight, landing further downwind; more wind: further east.
     assert res.jacobian[2, 0] > 0 and res.jacobian[1, 1] > 0
+
+
+class _Fall(kj.AbstractSystem):
+    """A body falling from rest with quadratic drag k (free fall for k = 0)."""
+
+    k: jax.Array
+    g: jax.Array
+
+    def state_names(self):
+        return ("h (m)", "vz_up (m/s)")
+
+    def vector_field(self, t, y, controls):
+        return jnp.stack([y[1], -self.g + self.k * y[1] ** 2])
+
+    def outputs(self, t, y, controls):
+        return {"h": y[0]}
+
+    def termination_height(self, t, y):
+        return y[0]
+
+    def parameter_refs(self):
+        return {"k": kj.ParamRef(lambda s: s.k), "g": kj.ParamRef(lambda s: s.g)}
+
+
+@pytest.mark.parametrize(
+    "mode", ["forward", pytest.param("reverse", marks=pytest.mark.slow)]
+)
+def test_time_of_flight_through_the_event_closed_form(mode):
+    # Free fall from h0: t = sqrt(2 h0 / g), dt/dg = -t / (2 g); with drag,
+    # dt/dk > 0. The ground event's root is differentiated (not held fixed).
+    system = _Fall(k=jnp.array(0.0), g=jnp.array(9.81))
+    y0 = jnp.array([50.0, 0.0])
+    res = kj.local_sensitivities(system, y0, 0.0, 10.0, ["g", "k"], mode=mode,
+                                 ts=jnp.linspace(0.0, 10.0, 11), **TOL)  # fmt: skip
+    assert res.quantities == ("t_end",)
+    t = math.sqrt(2 * 50.0 / 9.81)
+    np.testing.assert_allclose(res.q[0], t, rtol=1e-9)
+    np.testing.assert_allclose(res.jacobian[0, 0], -t / (2 * 9.81), rtol=1e-7)
+    # dt/dk at k = 0 by perturbation: h = g t^2 / 2 - k g^2 t^4 / 12 + O(k^2), so
+    # dt/dk = g t^3 / 12.
+    np.testing.assert_allclose(res.jacobian[0, 1], 9.81 * t**3 / 12, rtol=1e-7)
 
 
 # ------------------------------------------------------------------ Sobol
