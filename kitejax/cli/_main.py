@@ -1,8 +1,10 @@
 """The `kitejax` command line.
 
 `kitejax stability|simulate|trim FILE` dispatch on the system file's `[system] kind`;
-`kitejax fit LOG --system FILE --free NAMES...` runs an identification. The CLI always
-computes in float64.
+`kitejax fit LOG --system FILE --free NAMES...` runs an identification;
+`kitejax montecarlo FILE --samples N --out DIR` and `kitejax sensitivity FILE --out DIR`
+run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables. The CLI
+always computes in float64.
 """
 
 from __future__ import annotations
