@@ -1,7 +1,7 @@
 """Monte Carlo and sensitivities of a round-canopy cargo drop (canopy_payload_mc.toml).
 
 1. Monte Carlo: the file's `[montecarlo]` table (C_T and C_N spread and correlated,
-   wind speed / direction / roughness, release altitude and swing, mass), 1,000
+   wind speed and direction, release altitude and swing, mass), 1,000
    members from 1000 m to the ground; landing footprint with 1/2/3-sigma ellipses,
    histograms, timings (compile separately).
 2. First-order propagation as an independent check of the footprint: the autodiff

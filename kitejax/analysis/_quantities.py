@@ -86,6 +86,12 @@ def _weighted_mean(x, w):
     return jnp.sum(w * x) / jnp.maximum(jnp.sum(w), 1e-300)
 
 
+def _amplitude(x2_mean):
+    """`sqrt(2 mean(x^2))`, with a finite (zero) gradient when there is no swing."""
+    ok = x2_mean > 0
+    return jnp.where(ok, jnp.sqrt(2.0 * jnp.where(ok, x2_mean, 1.0)), 0.0)
+
+
 def _swing_angle(quat):
     """Angle of the body x axis (the lines) from the vertical (rad); the double-where
     keeps its gradient finite when hanging straight (angle zero)."""
@@ -115,7 +121,7 @@ def _canopy(system, traj, t0, controls, smooth, smooth_rel, late_fraction):
         "descent_rate_final": end["velocity_ned"][2],
         "load_factor_peak": _peak(load, w_end, smooth, smooth_rel),
         "swing_max_deg": jnp.degrees(_peak(swing, w, smooth, smooth_rel)),
-        "swing_amplitude_deg": jnp.degrees(jnp.sqrt(2.0 * _weighted_mean(swing**2, wl))),
+        "swing_amplitude_deg": jnp.degrees(_amplitude(_weighted_mean(swing**2, wl))),
     }
 
 
@@ -127,7 +133,7 @@ def _planar(system, traj, t0, controls, smooth, smooth_rel, late_fraction):
     return {
         "descent_rate_mean": _weighted_mean(out["descent_rate"], wl),
         "swing_max_deg": jnp.degrees(_peak(jnp.abs(theta), w, smooth, smooth_rel)),
-        "swing_amplitude_deg": jnp.degrees(jnp.sqrt(2.0 * _weighted_mean(theta**2, wl))),
+        "swing_amplitude_deg": jnp.degrees(_amplitude(_weighted_mean(theta**2, wl))),
         "tangent_force_peak": _peak(out["tangent_force"], w, smooth, smooth_rel),
         "normal_force_peak": _peak(jnp.abs(out["normal_force"]), w, smooth, smooth_rel),
     }
