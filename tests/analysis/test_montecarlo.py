@@ -127,7 +127,8 @@ def test_release_round_trip(kind):
         y0 = kj.canopy_initial_state((5.0, -3.0, -900.0), seed_angles=(0.2, -0.1, 0.05),
                                      velocity_ned=(1.0, 8.0, 6.0))  # fmt: skip
         new = {"release.altitude": 750.0, "release.theta_deg": -12.0,
-               "release.phi_deg": 7.0, "release.speed": 4.0, "release.q": 0.3}  # fmt: skip
+               "release.phi_deg": 7.0, "release.speed": 4.0,
+               "release.q": 0.3}  # fmt: skip
     else:
         system = kj.load_system(ROOT / PLANAR)
         y0 = system.initial_state(0.2, 0.1, 0.05)
