@@ -218,4 +218,46 @@ from .logs._map_template import MapTemplate, map_template, write_map_template
 # isort: split
 from .cli._virtual import scenario_from_doc
 
+# --- Monte Carlo and sensitivities (issue 11) ---
+# isort: split
+from .analysis._montecarlo import (
+    MonteCarloResult,
+    footprint_ellipses,
+    run_montecarlo,
+    summarise_montecarlo,
+)
+from .analysis._quantities import quantities, quantity_names
+from .analysis._release import apply_release, release_names, release_values
+from .analysis._sampling import (
+    Design,
+    LogNormal,
+    Normal,
+    TruncatedNormal,
+    Uniform,
+    Variable,
+    correlation_matrix,
+    process_slice,
+    sample_design,
+)
+from .analysis._sensitivity import (
+    LocalSensitivity,
+    local_sensitivities,
+    nominal_values,
+    tornado,
+)
+from .analysis._sobol import (
+    SobolIndices,
+    saltelli_design,
+    sobol,
+    sobol_indices,
+    sobol_montecarlo,
+)
+from .config._montecarlo import (
+    MonteCarloConfig,
+    RunCase,
+    load_montecarlo,
+    load_run_case,
+)
+from .config._sensitivity import SensitivityConfig, load_sensitivity
+
 __version__ = "0.1.0"
