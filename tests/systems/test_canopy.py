@@ -44,26 +44,51 @@ LAMBDAS = dict(
     lambda_44=123.47, lambda_45=97.10, lambda_55=944.44, lambda_66=609.35,
 )  # fmt: skip
 
+# The ram-air test article of data/systems/canopy_payload.toml as plain numbers: the
+# project builds its system from them (`_build`), the numpy reference (`_numpy_rhs`)
+# builds its own mass matrices and coefficients from the same numbers.
+RAM_AIR = dict(
+    canopy=(6.0, (-4.5, 0.0, 0.0), (43.5, 161.5, 129.5, 0.0, 0.0, 0.0)),  # J about O
+    payload=(100.0, (0.4, 0.0, 0.0), (4.17, 7.4, 7.4, 0.0, 0.0, 0.0)),  # J about its cm
+    lambdas=LAMBDAS,
+    S=30.0, l_D=5.8,
+    # Coefficient terms {(alpha, beta, delta, deltaDelta) exponents: weight}.
+    C_x={(0, 0, 0, 0): 1.6645, (1, 0, 0, 0): -1.0, (0, 0, 1, 0): 0.25,
+         (0, 2, 0, 0): 0.1},
+    C_y={(0, 0, 0, 0): -0.6896, (1, 0, 0, 0): 0.6, (0, 0, 1, 0): 0.3},
+    C_z={(0, 1, 0, 0): 0.4, (0, 0, 0, 1): 0.4},  # (C_z0 + 0 alpha)(beta + deltaDelta)
+    m_x={(0, 1, 0, 0): 0.04, (0, 0, 0, 1): 0.08},
+    m_y={(0, 1, 0, 0): 0.0, (0, 0, 0, 1): 0.0},
+    m_z={(0, 0, 0, 0): -1.2893, (1, 0, 0, 0): 1.0, (0, 0, 1, 0): -0.05},
+)  # fmt: skip
+
+
+def _build(inp, wind):
+    """The project's CanopyPayload from the plain numbers of `RAM_AIR`-like inputs."""
+    Cx, Cy = np.zeros((4, 4)), np.zeros((5, 5))
+    for (i, j, k, _), w in inp["C_x"].items():
+        if j == 0:
+            Cx[i, k] = w
+    for (i, _, k, _), w in inp["C_y"].items():
+        Cy[i, k] = w
+    name = kj.monomial_name
+    aero = seed_main_canopy_aero(
+        inp["S"], l_D=inp["l_D"], C_x=Cx, C_x4=inp["C_x"].get((0, 2, 0, 0), 0.0),
+        C_y=Cy, C_z0=inp["C_z"][(0, 1, 0, 0)], C_z1=inp["C_z"].get((1, 1, 0, 0), 0.0),
+        m_x={name(e): w for e, w in inp["m_x"].items()},
+        m_y={name(e): w for e, w in inp["m_y"].items()},
+        m_z={name(e): w for e, w in inp["m_z"].items()}, beta="smooth",
+    )  # fmt: skip
+    body = compose_mass_properties(
+        MassProperties(*inp["canopy"]), rigid_payload(*inp["payload"])
+    )
+    lam = ApparentMass.from_entries(**inp["lambdas"])
+    return CanopyPayload(body, lam, aero, ISA(), wind)
+
 
 def ram_air(wind_speed=0.0, wind_dir=270.0):
     """The ram-air test article of data/systems/canopy_payload.toml, built in Python."""
-    Cx = np.zeros((4, 4))
-    Cx[0, 0], Cx[1, 0], Cx[0, 1] = 1.6645, -1.0, 0.25
-    Cy = np.zeros((5, 5))
-    Cy[0, 0], Cy[1, 0], Cy[0, 1] = -0.6896, 0.6, 0.3
-    aero = seed_main_canopy_aero(
-        30.0, l_D=5.8, C_x=Cx, C_x4=0.1, C_y=Cy, C_z0=0.4, C_z1=0.0,
-        m_x={"b1": 0.04, "dd1": 0.08}, m_y={"b1": 0.0, "dd1": 0.0},
-        m_z={"const": -1.2893, "a1": 1.0, "d1": -0.05}, beta="smooth",
-    )  # fmt: skip
-    canopy = MassProperties(6.0, [-4.5, 0, 0], [43.5, 161.5, 129.5, 0, 0, 0])
-    body = compose_mass_properties(
-        canopy, rigid_payload(100.0, [0.4, 0, 0], [4.17, 7.4, 7.4, 0, 0, 0])
-    )
-    return CanopyPayload(
-        body, ApparentMass.one_plane(**LAMBDAS), aero, ISA(),
-        ConstantWind(wind_speed, wind_dir),
-    )  # fmt: skip
+    return _build(RAM_AIR, ConstantWind(wind_speed, wind_dir))
 
 
 SYS = ram_air()
@@ -242,33 +267,30 @@ def test_steady_vertical_descent_axisymmetric(atm):
         assert abs(float(out["velocity_ned"][0, 2]) - v_ref) > 1.0
 
 
-def _planar_model(system):
+def _planar_model(inp):
     """Hand-derived 3-DOF Kirchhoff model in the glide plane (no wind, delta = 0).
 
     States (u, v, r, theta): velocity of O in body x (down the axis) and y (forward),
     pitch rate about body z, and theta the angle of body x from NED down (x_b =
     sin(theta) e_N + cos(theta) e_D, y_b = cos(theta) e_N - sin(theta) e_D, z_b = e_E,
     so theta' = r). Momenta P = M3 (u, v, r) with the 3x3 (u, v, r) block of
-    M_RB + Lambda; Kirchhoff in the plane:
+    M_RB + Lambda (assembled in the test from the inputs); Kirchhoff in the plane:
         P_u' - r P_v = F_u,   P_v' + r P_u = F_v,   P_r' + u P_v - v P_u = M_r.
     Gravity m g (cos theta, -sin theta) at r_c; aerodynamics at r_D = (-l_D, 0, 0) with
     alpha = atan2(|v_Dy|, v_Dx), v_D = (u, v - l_D r), beta = 0, monomials by hand.
     """
     idx = [0, 1, 5]
-    Mt = np.asarray(system.mass_matrix())[np.ix_(idx, idx)]
-    m = float(system.body.mass)
-    xc, yc = (float(x) for x in np.asarray(system.body.r_c)[:2])
-    aero = system.aero
-    lD = -float(aero.r_D[0])
-    S, L = float(aero.S), float(aero.L)
-    g = float(system.g)
+    M_RB, Lam, m, rc = _numpy_matrices(inp)
+    Mt = (M_RB + Lam)[np.ix_(idx, idx)]
+    xc, yc = rc[:2]
+    lD, S = inp["l_D"], inp["S"]
+    L = math.sqrt(4 * S / math.pi)
+    g = 9.80665
 
-    def coeff(c, alpha):
-        val = 0.0
-        for (i, j, k, l_), w in zip(c.exponents, c.weights, strict=True):
-            if j == 0 and k == 0 and l_ == 0:  # beta = delta = deltaDelta = 0
-                val = val + w * alpha**i
-        return val
+    def coeff(name, alpha):
+        # beta = delta = deltaDelta = 0 in the plane
+        return sum(w * alpha**i for (i, j, k, l_), w in inp[name].items()
+                   if j == k == l_ == 0)  # fmt: skip
 
     def f(x, rho):
         u, v, r, th = x
@@ -276,9 +298,9 @@ def _planar_model(system):
         V2 = u**2 + vDy**2
         alpha = jnp.arctan2(jnp.sqrt(vDy**2), u)
         q = 0.5 * rho * V2
-        Fx = -q * S * coeff(aero.C_x, alpha)
-        Fy = -q * S * coeff(aero.C_y, alpha)
-        Mz = -lD * Fy + q * S * L * coeff(aero.m_z, alpha)
+        Fx = -q * S * coeff("C_x", alpha)
+        Fy = -q * S * coeff("C_y", alpha)
+        Mz = -lD * Fy + q * S * L * coeff("m_z", alpha)
         gx, gy = m * g * jnp.cos(th), -m * g * jnp.sin(th)
         Mz = Mz + (xc * gy - yc * gx)
         P = jnp.asarray(Mt) @ jnp.stack([u, v, r])
@@ -305,7 +327,7 @@ def test_planar_restriction_modes():
     assert abs(R[1, 0]) < 1e-12
     x3 = jnp.array([y[7], y[8], y[12], theta])
     rho = float(SYS.atmosphere.density(-y[2]))
-    f3 = _planar_model(SYS)
+    f3 = _planar_model(RAM_AIR)
     np.testing.assert_allclose(np.asarray(f3(x3, rho)[:3]), 0.0, atol=1e-9)
     A3 = np.asarray(jax.jacfwd(f3)(x3, rho))
     lam3 = np.linalg.eigvals(A3)
@@ -315,63 +337,98 @@ def test_planar_restriction_modes():
     assert np.sum(np.abs(lam6) < 1e-9) == 1
 
 
-def _numpy_rhs(system):
-    """Independent numpy implementation of the canopy equations (no wind, ISA)."""
-    M = np.asarray(system.mass_matrix())
-    Lam = np.asarray(system.apparent_mass.matrix())
-    m = float(system.body.mass)
-    rc = np.asarray(system.body.r_c)
-    aero = system.aero
-    rD = np.asarray(aero.r_D)
-    S, L = float(aero.S), float(aero.L)
-    g = float(system.g)
-    coeffs = [aero.C_x, aero.C_y, aero.C_z, aero.m_x, aero.m_y, aero.m_z]
+def _skew(r):
+    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
 
-    def isa_rho(h):
-        H = 6356766.0 * h / (6356766.0 + h)  # geopotential altitude (US 1976)
-        T = 288.15 - 0.0065 * H
-        p = 101325.0 * (T / 288.15) ** (9.80665 / (287.05287 * 0.0065))
-        return p / (287.05287 * T)
 
-    def dcm(q):
-        w, x, y, z = q / np.linalg.norm(q)
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ])  # fmt: skip
+def _tensor(J):
+    # [J_xx, J_yy, J_zz, J_xy, J_xz, J_yz], products of inertia (integral x y dm).
+    return np.array([[J[0], -J[3], -J[4]], [-J[3], J[1], -J[5]], [-J[4], -J[5], J[2]]])
 
-    def C(p, nu):
-        v, w = nu[:3], nu[3:]
-        return np.concatenate(
-            [np.cross(w, p[:3]), np.cross(w, p[3:]) + np.cross(v, p[:3])]
-        )
+
+def _numpy_matrices(inp):
+    """M_RB and Lambda about the koush, assembled here from the inputs: canopy (inertia
+    about O) + rigid payload (inertia about its own centre, shifted by Steiner)."""
+    (m1, r1, J1), (m2, r2, J2) = inp["canopy"], inp["payload"]
+    r1, r2 = np.asarray(r1), np.asarray(r2)
+    m = m1 + m2
+    rc = (m1 * r1 + m2 * r2) / m
+    J_O = _tensor(J1) + _tensor(J2) + m2 * (r2 @ r2 * np.eye(3) - np.outer(r2, r2))
+    M_RB = np.block([[m * np.eye(3), -m * _skew(rc)], [m * _skew(rc), J_O]])
+    Lam = np.zeros((6, 6))
+    for name, val in inp["lambdas"].items():
+        i, j = int(name[7]) - 1, int(name[8]) - 1
+        Lam[i, j] = Lam[j, i] = val
+    return M_RB, Lam, m, rc
+
+
+def _isa_rho(h):
+    H = 6356766.0 * h / (6356766.0 + h)  # geopotential altitude (US 1976)
+    T = 288.15 - 0.0065 * H
+    p = 101325.0 * (T / 288.15) ** (9.80665 / (287.05287 * 0.0065))
+    return p / (287.05287 * T)
+
+
+def _dcm(q):
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def _kirchhoff_C(p, nu):
+    v, w = nu[:3], nu[3:]
+    return np.concatenate([np.cross(w, p[:3]), np.cross(w, p[3:]) + np.cross(v, p[:3])])
+
+
+def _no_wind(h):
+    return np.zeros(3), np.zeros(3)
+
+
+def _numpy_rhs(inp, wind=_no_wind, controls=lambda t: (0.0, 0.0)):
+    """Independent numpy implementation of the canopy equations (ISA, smooth sideslip):
+    matrices and coefficients from the plain inputs, `wind(h) -> (W, dW/dh)` in NED,
+    `controls(t) -> (delta, deltaDelta)`."""
+    M_RB, Lam, m, rc = _numpy_matrices(inp)
+    M = M_RB + Lam
+    rD = np.array([-inp["l_D"], 0.0, 0.0])
+    S = inp["S"]
+    L = math.sqrt(4 * S / math.pi)  # nominal diameter
+    g = 9.80665
+    names = ["C_x", "C_y", "C_z", "m_x", "m_y", "m_z"]
 
     def rhs(t, y):
         q, nu = y[3:7], y[7:]
         v, w = nu[:3], nu[3:]
-        R = dcm(q)
-        rho = isa_rho(-y[2])
-        vD = v + np.cross(w, rD)
+        R = _dcm(q)
+        h = -y[2]
+        W, dWdh = wind(h)
+        w_b = R.T @ W
+        h_dot = -(R @ v)[2]
+        w_b_dot = -np.cross(w, w_b) + (R.T @ dWdh) * h_dot
+        d, dd = controls(t)
+        vD = v - w_b + np.cross(w, rD)
         V = np.linalg.norm(vD)
-        alpha = math.atan2(math.hypot(vD[1], vD[2]), vD[0])
-        beta = math.asin(vD[2] / V)
-        c = [sum(wt * alpha**i * beta**j for (i, j, k, l_), wt in
-                 zip(cc.exponents, np.asarray(cc.weights), strict=True) if k == l_ == 0)
-             for cc in coeffs]  # fmt: skip
-        qd = 0.5 * rho * V * V
+        x = (math.atan2(math.hypot(vD[1], vD[2]), vD[0]), math.asin(vD[2] / V), d, dd)
+        c = [sum(wt * np.prod([xi**e for xi, e in zip(x, ex, strict=True)])
+                 for ex, wt in inp[n].items()) for n in names]  # fmt: skip
+        qd = 0.5 * _isa_rho(h) * V * V
         F = -qd * S * np.array(c[:3])
         Mo = np.cross(rD, F) + qd * S * L * np.array(c[3:])
         Fg = m * g * (R.T @ np.array([0.0, 0, 1]))
         tau = np.concatenate([F + Fg, Mo + np.cross(rc, Fg)])
-        M_RB = M - Lam
-        nud = np.linalg.solve(M, tau - C(M_RB @ nu, nu) - C(Lam @ nu, nu))
-        w0, x, yq, z = q
+        nu_r = np.concatenate([v - w_b, w])
+        rhs6 = (tau - _kirchhoff_C(M_RB @ nu, nu) - _kirchhoff_C(Lam @ nu_r, nu_r)
+                + Lam[:, :3] @ w_b_dot)  # fmt: skip
+        nud = np.linalg.solve(M, rhs6)
+        w0, x1, y1, z1 = q
         qdot = 0.5 * np.array([
-            -x * w[0] - yq * w[1] - z * w[2],
-            w0 * w[0] + yq * w[2] - z * w[1],
-            w0 * w[1] + z * w[0] - x * w[2],
-            w0 * w[2] + x * w[1] - yq * w[0],
+            -x1 * w[0] - y1 * w[1] - z1 * w[2],
+            w0 * w[0] + y1 * w[2] - z1 * w[1],
+            w0 * w[1] + z1 * w[0] - x1 * w[2],
+            w0 * w[2] + x1 * w[1] - y1 * w[0],
         ]) - 1.0 * (q @ q - 1.0) * q  # fmt: skip
         return np.concatenate([R @ v, qdot, nud])
 
@@ -389,29 +446,105 @@ Y_TUMBLE = canopy_initial_state(
 )
 
 
+def _dop853(rhs, y0, ts, breaks=()):
+    """scipy DOP853 at 1e-12, restarted at the control breakpoints (kinks)."""
+    ts = np.asarray(ts)
+    edges = sorted({ts[0], ts[-1], *[b for b in breaks if ts[0] < b < ts[-1]]})
+    out, y = np.empty((len(ts), len(y0))), np.asarray(y0)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        sol = scipy.integrate.solve_ivp(rhs, (a, b), y, method="DOP853", rtol=1e-12,
+                                        atol=1e-12, dense_output=True)  # fmt: skip
+        sel = (ts >= a) & (ts <= b)
+        out[sel] = sol.sol(ts[sel]).T
+        y = sol.y[:, -1]
+    return out
+
+
+# Non-zero controls (same knots as CTRL0: the one trace of sim_main), so that every
+# delta and deltaDelta monomial acts.
+_KNOTS = [0.0, 2.0, 4.0, 60.0]
+_D, _DD = [0.1, 0.3, 0.15, 0.15], [0.05, -0.1, 0.02, 0.02]
+CTRL_T = ControlSchedule(_KNOTS, _D, _DD)
+JUMPS = jnp.asarray(_KNOTS[1:3])  # step onto the kinks, as the reference does
+
+
+def _ctrl_np(t):
+    return np.interp(t, _KNOTS, _D), np.interp(t, _KNOTS, _DD)
+
+
 def test_dop853_independent_rhs_tumbling():
-    rhs = _numpy_rhs(SYS)
+    rhs = _numpy_rhs(RAM_AIR, controls=_ctrl_np)
     y0 = np.asarray(Y_TUMBLE)
-    # The jax vector field equals the numpy one at the start.
-    f = np.asarray(SYS.vector_field(0.0, Y_TUMBLE, None))
-    np.testing.assert_allclose(f, rhs(0.0, y0), rtol=1e-11, atol=1e-11)
+    # The jax vector field equals the numpy one at the start and mid-ramp.
+    for t in (0.0, 1.3):
+        f = np.asarray(SYS.vector_field(t, Y_TUMBLE, CTRL_T))
+        np.testing.assert_allclose(f, rhs(t, y0), rtol=1e-12, atol=1e-12)
     ts = jnp.linspace(0.0, 15.0, 41)
-    tr = sim_main(SYS, Y_TUMBLE, CTRL0, ts)
-    ref = scipy.integrate.solve_ivp(
-        rhs,
-        (0.0, 15.0),
-        y0,
-        method="DOP853",
-        t_eval=np.asarray(ts),
-        rtol=1e-12,
-        atol=1e-12,
-    )
-    np.testing.assert_allclose(np.asarray(tr.ys), ref.y.T, rtol=1e-6, atol=1e-6)
+    tr = kj.simulate(SYS, Y_TUMBLE, 0.0, 15.0, ts=ts, controls=CTRL_T, rtol=1e-10,
+                     atol=1e-10, jump_ts=JUMPS)  # fmt: skip
+    ref = _dop853(rhs, y0, ts, _KNOTS)
+    # Measured (rtol 1e-10 against 1e-12): 1.5e-8 m in position, 7e-10 elsewhere.
+    err = np.abs(np.asarray(tr.ys) - ref)
+    assert np.max(err[:, :3]) < 5e-7, np.max(err[:, :3])
+    assert np.max(err[:, 3:]) < 1e-7, np.max(err[:, 3:])
     # A real oscillation: swing and lateral swing change sign.
-    out = tr.outputs(SYS)
+    out = tr.outputs(SYS, CTRL_T)
     sa = np.asarray(out["seed_angles"])
     assert np.ptp(sa[:, 0]) > 0.5 and np.ptp(sa[:, 1]) > 0.3
     assert bool(tr.success)
+
+
+# A variant with every coupling switched on: products of inertia, an off-axis payload,
+# all 21 lambda_ij, mixed alpha-delta monomials, in a sheared (power-law) wind.
+SHEAR = {
+    **RAM_AIR,
+    "canopy": (6.0, (-4.5, 0.0, 0.0), (43.5, 161.5, 129.5, 1.5, 0.0, 0.0)),
+    "payload": (100.0, (0.4, 0.05, 0.03), (4.17, 7.4, 7.4, 0.1, -0.05, 0.02)),
+    "lambdas": {**LAMBDAS, "lambda_13": 2.0, "lambda_14": -1.5, "lambda_15": 3.0,
+                "lambda_23": 1.0, "lambda_24": -2.0, "lambda_25": 4.0,
+                "lambda_36": -3.0, "lambda_46": 2.5, "lambda_56": -6.0},
+    "C_x": {**RAM_AIR["C_x"], (1, 0, 1, 0): 0.2, (0, 0, 2, 0): -0.1},
+    "C_y": {**RAM_AIR["C_y"], (2, 0, 1, 0): -0.1},
+    "C_z": {(0, 1, 0, 0): 0.4, (0, 0, 0, 1): 0.4, (1, 1, 0, 0): 0.1,
+            (1, 0, 0, 1): 0.1},
+    "m_y": {(0, 1, 0, 0): 0.02, (0, 0, 0, 1): -0.03},
+}  # fmt: skip
+_PL = dict(speed_ref=6.0, h_ref=10.0, exponent=0.35, direction_deg=240.0)
+
+
+def _power_law_np(h):
+    d = math.radians(_PL["direction_deg"])
+    W = -_PL["speed_ref"] * (h / _PL["h_ref"]) ** _PL["exponent"]
+    W = W * np.array([math.cos(d), math.sin(d), 0.0])
+    return W, W * _PL["exponent"] / h
+
+
+def test_dop853_independent_rhs_sheared_wind():
+    """Every coupling on, in a power-law wind (the R^T dW/dh h' term of w_b')."""
+    sysm = _build(SHEAR, kj.PowerLawWind(**_PL))
+    rhs = _numpy_rhs(SHEAR, wind=_power_law_np, controls=_ctrl_np)
+    y0 = np.array(canopy_initial_state(
+        (0.0, 0.0, -300.0), seed_angles=(0.5, -0.3, 0.3), v_body=(4.0, 9.0, -1.0),
+        omega_body=(0.3, -0.5, 0.6),
+    ))  # fmt: skip
+    y0[7:10] += _dcm(y0[3:7]).T @ _power_law_np(300.0)[0]  # start moving with the air
+    for t in (0.0, 3.1):
+        f = np.asarray(sysm.vector_field(t, jnp.asarray(y0), CTRL_T))
+        np.testing.assert_allclose(f, rhs(t, y0), rtol=1e-12, atol=1e-12)
+    # The shear term matters here: without it the accelerations differ by far more.
+    no_shear = _numpy_rhs(SHEAR, wind=lambda h: (_power_law_np(h)[0], np.zeros(3)),
+                          controls=_ctrl_np)  # fmt: skip
+    assert np.max(np.abs(no_shear(0.0, y0) - rhs(0.0, y0))) > 1e-2
+    ts = jnp.linspace(0.0, 10.0, 21)
+    tr = kj.simulate(sysm, jnp.asarray(y0), 0.0, 10.0, ts=ts, controls=CTRL_T,
+                     rtol=1e-10, atol=1e-10, jump_ts=JUMPS)  # fmt: skip
+    assert bool(tr.success) and not bool(tr.impacted)
+    ref = _dop853(rhs, y0, ts, _KNOTS)
+    # Measured: 4e-9 m in position, 6e-9 elsewhere.
+    err = np.abs(np.asarray(tr.ys) - ref)
+    assert np.max(err[:, :3]) < 5e-7, np.max(err[:, :3])
+    assert np.max(err[:, 3:]) < 1e-7, np.max(err[:, 3:])
+    assert np.ptp(ref[:, 2]) > 30.0  # descends through the shear layer
 
 
 @eqx.filter_jit
@@ -427,7 +560,7 @@ def _fixed_step(system, y0, dt):
 @pytest.mark.slow
 def test_convergence_order_fixed_step():
     ref = scipy.integrate.solve_ivp(
-        _numpy_rhs(SYS),
+        _numpy_rhs(RAM_AIR),
         (0.0, 4.0),
         np.asarray(Y_TUMBLE),
         method="DOP853",
@@ -528,7 +661,9 @@ GROUPS = {
 
 def test_gradients_vs_finite_differences_axial_start():
     """Directional derivatives (two random directions per parameter group, every
-    component nonzero) of a trajectory loss started in purely axial flow."""
+    component nonzero) of a trajectory loss started in purely axial flow. (The aero
+    weights and lambda_ij are also checked one by one in
+    test_gradient_of_every_aero_weight_and_lambda.)"""
     x0, g, y0, skip, npar = _grad_setup("axial")
     names = GRAD_NAMES + [f"control value {k}" for k in range(8)]
     rng = np.random.default_rng(5)
@@ -585,6 +720,52 @@ def test_gradients_vs_finite_differences_every_parameter(start):
             bad.append((names[k], g[k], [fd[k] for fd in fds]))
     assert not bad, bad
     assert np.sum(np.abs(g) > 1e-6) > 60  # the test sees real sensitivities
+
+
+AERO_NAMES = [
+    n for n in SYS.parameter_names() if n.startswith(("C_", "m_x", "m_y", "m_z"))
+]
+FIX_NAMES = list(LAMBDA_NAMES) + AERO_NAMES
+_TS_FIX = jnp.linspace(0.0, 1.0, 6)
+
+
+def _fixed_loss(p):
+    """Non-quadratic loss of a fixed-step (dt = 0.05) solve from the glide start with
+    non-zero controls: a smooth function of the parameters, so central differences
+    of it converge and the AD derivative of the same discrete map must match."""
+    s = SYS.with_parameters(FIX_NAMES, p)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, a: s.vector_field(t, y, CTRL_T)),
+        diffrax.Tsit5(), 0.0, 1.0, 0.05, Y_GLIDE,
+        saveat=diffrax.SaveAt(ts=_TS_FIX), stepsize_controller=diffrax.ConstantStepSize(),
+        adjoint=diffrax.ForwardMode(), max_steps=20,
+    )  # fmt: skip
+    return _loss_of_ys(sol.ys, Y_GLIDE)
+
+
+def test_gradient_of_every_aero_weight_and_lambda():
+    """Per-parameter check of every aero weight (53) and every lambda_ij (21): forward
+    mode (one jvp per parameter) against central differences with Richardson
+    extrapolation, all in one vmapped batch (one compilation)."""
+    p0 = np.asarray(SYS.get_parameters(FIX_NAMES))
+    n = p0.size
+    scale = np.array([100.0 if nm.startswith("lambda_") else 1.0 for nm in FIX_NAMES])
+    h = 1e-4 * np.maximum(scale, np.abs(p0))
+    steps = np.array([1.0, 0.5, -0.5, -1.0])
+    P = (p0[None, None, :] + steps[:, None, None] * np.diag(h)[None]).reshape(-1, n)
+    # Rows: n tangents e_k at p0, then the 4 n finite-difference points (no tangent).
+    primals = np.concatenate([np.tile(p0, (n, 1)), P])
+    tangents = np.concatenate([np.eye(n), np.zeros_like(P)])
+    jvp = jax.jit(jax.vmap(lambda p, t: jax.jvp(_fixed_loss, (p,), (t,))))
+    L, dL = (np.asarray(x) for x in jvp(jnp.asarray(primals), jnp.asarray(tangents)))
+    ad, L = dL[:n], L[n:].reshape(4, n)
+    fd = (4 * (L[1] - L[2]) / h - (L[0] - L[3]) / (2 * h)) / 3
+    # Measured: 3e-7 relative at worst (round-off of the differences).
+    err = np.abs(ad - fd) / np.abs(ad)
+    bad = [(FIX_NAMES[k], ad[k], fd[k]) for k in np.flatnonzero(err > 1e-5)]
+    assert not bad, bad
+    # Every parameter has a real sensitivity here (controls and sideslip non-zero).
+    assert np.all(np.abs(ad) > 1e-4), [FIX_NAMES[k] for k in np.argsort(np.abs(ad))[:5]]
 
 
 def test_ensemble_vmap_equals_loop_and_no_retrace():
