@@ -4,6 +4,7 @@ bad files give ConfigErrors naming file:line, key and value; the CLI commands ru
 import json
 import pathlib
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -91,6 +92,11 @@ def test_bad_files(text, old, new, match):
 def test_fit_table_is_skipped(text):
     sysm = _load(text + '\n[fit]\nfree = ["lambda_11"]\nanything = 3\n')
     assert isinstance(sysm, kj.CanopyPayload)
+    # The [fit] table (the CLI's) changes nothing in the system: every parameter and
+    # the structure equal those of the file without it.
+    plain = _load(text)
+    assert bool(eqx.tree_equal(sysm, plain))
+    assert float(sysm.get_parameters(["lambda_11"])[0]) == 82.03
 
 
 def test_other_presets(text):

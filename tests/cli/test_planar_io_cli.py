@@ -46,7 +46,16 @@ def test_bundled_files_load_and_agree(repo_root):
 
 def test_reference_table_and_fit_table():
     sysm = _load(GOOD + "[reference]\nr = 0.762\nrho = 1.225\ng = 9.81\n[fit]\nx = 1\n")
-    assert sysm.is_dimensional and float(sysm.r) == 0.762
+    assert sysm.is_dimensional
+    assert (float(sysm.r), float(sysm.rho), float(sysm.g)) == (0.762, 1.225, 9.81)
+    # v0 = sqrt(2 (m_p + m_L) g r / C_T) from the file's numbers (eq 36).
+    v0 = np.sqrt(2 * (0.475 + 93.204) * 9.81 * 0.762 / 1.08)
+    np.testing.assert_allclose(float(sysm.v0()), v0, rtol=1e-14)
+    np.testing.assert_allclose(float(sysm.time_scale()), 0.762 / v0, rtol=1e-14)
+    # The [fit] table is the CLI's: it changes nothing in the system.
+    plain = _load(GOOD + "[reference]\nr = 0.762\nrho = 1.225\ng = 9.81\n")
+    for name in kj.PLANAR_PARAMETER_NAMES:
+        assert float(getattr(sysm, name)) == float(getattr(plain, name)), name
 
 
 @pytest.mark.parametrize(

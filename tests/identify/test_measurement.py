@@ -359,10 +359,52 @@ def repo_root_module():
 
 
 def test_canopy_system_provides_every_rigid_sensor(canopy):
-    """The canopy-with-payload system has the outputs every rigid-body kind needs."""
-    for kind in RIGID_KINDS:
-        m = measurement_for(_channel(kind), canopy)
-        assert m is not None
+    """Every rigid-body kind on the canopy-with-payload system equals its closed form
+    from the state and the system's accelerations (lever arm and sensor rotation
+    included)."""
+    from kitejax.physics._frames import dcm_to_quat, dcm_to_seed_angles
+
+    y = canopy.initial_state(
+        (5.0, -3.0, -900.0),
+        seed_angles=np.radians([20.0, 8.0, 30.0]),
+        v_body=(6.0, 1.0, 0.5),
+        omega_body=(0.1, -0.2, 0.3),
+    )
+    kinds = list(RIGID_KINDS)
+    ms = [measurement_for(_channel(k, meta={"ground_altitude_msl": 100.0}), canopy)
+          for k in kinds]  # fmt: skip
+    # One compilation for the outputs and all the models.
+    out, gots = eqx.filter_jit(
+        lambda s, y: (s.outputs(0.0, y, None), [m(s, 0.0, y, None) for m in ms])
+    )(canopy, y)
+    R = np.asarray(quat_to_dcm(y[3:7]))
+    w, wd = np.asarray(y[10:13]), np.asarray(out["omega_dot_body"])
+    # Acceleration of the lever-arm point, body axes: a_O + w' x r + w x (w x r).
+    a_P = (np.asarray(out["accel_body"]) + np.cross(wd, R_LEVER)
+           + np.cross(w, np.cross(w, R_LEVER)))  # fmt: skip
+    g_b = R.T @ np.array([0.0, 0.0, float(canopy.g)])
+    h_s = 900.0 - (R @ R_LEVER)[2]
+    Rs = R @ C_SENSOR
+    expected = {
+        "position_ned": np.asarray(y[:3]) + R @ R_LEVER,
+        "velocity_ned": R @ (np.asarray(y[7:10]) + np.cross(w, R_LEVER)),
+        "acceleration_ned": R @ a_P,
+        "altitude": [h_s],
+        "pressure": [_isa_closed_form(100.0 + h_s)],
+        "angular_rate": C_SENSOR.T @ w,
+        "specific_force": C_SENSOR.T @ (a_P - g_b),
+        "attitude_quat": np.asarray(dcm_to_quat(Rs)),
+        "seed_angles": np.asarray(jnp.stack(dcm_to_seed_angles(Rs))),
+    }
+    for kind, got in zip(kinds, gots, strict=True):
+        got = np.asarray(got)
+        if kind == "euler321":
+            np.testing.assert_allclose(np.asarray(euler321_to_dcm(*got)), Rs, atol=1e-12)
+            continue
+        if kind == "attitude_quat":
+            got = got * np.sign(got[0] * expected[kind][0])
+        np.testing.assert_allclose(got, expected[kind], rtol=1e-12, atol=1e-10,
+                                   err_msg=kind)  # fmt: skip
 
 
 @pytest.mark.slow

@@ -100,19 +100,33 @@ def test_angle_gradients_vs_finite_differences(v):
 def test_angles_safe_at_axial_flow_and_rest(v):
     v = jnp.asarray(v, dtype=float)
     vals = np.asarray(j_angles(v))
-    assert np.all(np.isfinite(vals))
-    for jac in (j_angles_jac(v), j_angles_jacrev(v)):
-        assert np.all(np.isfinite(np.asarray(jac)))
+    jacs = [np.asarray(j(v)) for j in (j_angles_jac, j_angles_jacrev)]
+    for jac in jacs:
+        assert np.all(np.isfinite(jac))
+    np.testing.assert_allclose(jacs[0], jacs[1], atol=1e-15)
+    speed = float(np.linalg.norm(v))
     if v[0] > 0:
+        # (alpha1, beta1, sideslip, total, glide-plane) all zero in axial flow.
         np.testing.assert_allclose(vals, 0.0, atol=0)
         # alpha1 (a cone), the smooth sideslip and the glide-plane angle: central
         # differences agree there.
         num = fd_jac(j_angles, np.asarray(v), 1e-6)
-        np.testing.assert_allclose(
-            np.asarray(j_angles_jac(v))[[0, 2, 3, 4]], num[[0, 2, 3, 4]], atol=1e-8
-        )
-        np.testing.assert_allclose(j_angles_jac(v)[2], [0.0, 0.0, 1.0 / 12.0], atol=1e-15)
-        np.testing.assert_allclose(j_angles_jac(v)[4], [0.0, 1.0 / 12.0, 0.0], atol=1e-15)
+        np.testing.assert_allclose(jacs[0][[0, 2, 3, 4]], num[[0, 2, 3, 4]], atol=1e-8)
+    elif v[0] < 0:
+        # Reverse axial flow: alpha1 = total angle = glide-plane angle = pi, no
+        # sideslip; beta1 (undefined: v_y = v_z = 0) takes the safe value 0.
+        np.testing.assert_allclose(vals, [np.pi, 0.0, 0.0, np.pi, np.pi], atol=1e-15)
+        # The cone apex of alpha1 gives the symmetric subgradient 0.
+        np.testing.assert_allclose(jacs[0][[0, 1, 3]], 0.0, atol=0)
+    else:
+        # At rest every angle and every derivative is the safe value 0.
+        np.testing.assert_allclose(vals, 0.0, atol=0)
+        np.testing.assert_allclose(jacs[0], 0.0, atol=0)
+        return
+    # d asin(v_z/|v|)/dv = (0, 0, 1/|v|) and d atan2(v_y, v_x)/dv = (0, v_x/|v|^2, 0)
+    # on the axis, both directions.
+    np.testing.assert_allclose(jacs[0][2], [0.0, 0.0, 1.0 / speed], atol=1e-15)
+    np.testing.assert_allclose(jacs[0][4], [0.0, float(v[0]) / speed**2, 0.0], atol=1e-15)
 
 
 def test_seed_beta_domain_flag():

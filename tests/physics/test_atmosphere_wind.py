@@ -180,8 +180,22 @@ def test_atmosphere_bad_input(make, match):
 
 def test_atmosphere_under_jit_and_vmap():
     f = jax.jit(jax.vmap(lambda T0, h: ISA(T0=T0).density(h)))
-    out = f(jnp.array([280.0, 288.15]), jnp.array([0.0, 5000.0]))
-    np.testing.assert_allclose(out[1], 0.73643, rtol=1e-4)
+    T0s = jnp.array([280.0, 288.15, 300.0, 288.15])
+    hs = jnp.array([0.0, 5000.0, 3000.0, 11000.0])
+    out = np.asarray(f(T0s, hs))
+    # Every member equals its own unbatched evaluation ...
+    loop = [
+        float(ISA(T0=float(T)).density(float(h))) for T, h in zip(T0s, hs, strict=True)
+    ]
+    np.testing.assert_allclose(out, loop, rtol=1e-14)
+    # ... and the closed form of the troposphere, rho = p0/(R T0) (T/T0)^(g/(R L) - 1)
+    # with T = T0 - L H (H geopotential), for each member's own T0.
+    R, L, g = 287.05287, 0.0065, 9.80665
+    H = 6356766.0 * np.asarray(hs) / (6356766.0 + np.asarray(hs))
+    T = np.asarray(T0s) - L * H
+    rho = 101325.0 / (R * np.asarray(T0s)) * (T / np.asarray(T0s)) ** (g / (R * L) - 1)
+    np.testing.assert_allclose(out, rho, rtol=1e-12)
+    np.testing.assert_allclose(out[1], 0.73643, rtol=1e-4)  # US 1976 table
 
 
 # ----------------------------------------------------------------------------- wind

@@ -77,7 +77,13 @@ def test_point_mass_inertia_and_parallel_axis():
     Jcloud = mk * np.array([np.sum(y * y + z * z), np.sum(x * x + z * z),
                             np.sum(x * x + y * y), np.sum(x * y), np.sum(x * z),
                             np.sum(y * z)])  # fmt: skip
-    np.testing.assert_allclose(np.asarray(props.inertia), Jcloud, rtol=1e-3)
+    # The midpoint cloud of n = 20 cells per axis has the second moment
+    # (a^2 / 12)(1 - 1/n^2) per axis exactly (the means and cross moments are exact):
+    # the box inertia about its cm is biased by exactly -Jbox_cm / n^2.
+    n = g.size
+    np.testing.assert_allclose(
+        np.asarray(props.inertia) - Jbox_cm / n**2, Jcloud, rtol=1e-13, atol=1e-15
+    )
     np.testing.assert_allclose(np.asarray(props.r_c), r, rtol=1e-12)
 
 

@@ -311,15 +311,16 @@ def test_small_amplitude_follows_linear_closed_form(si):
     assert rel05 < 2e-4, rel05
     ratio = np.max(np.abs(d1)) / np.max(np.abs(d05))
     assert 7.0 < ratio < 9.0, ratio
-    # At the report's 10 deg the difference is larger but still small (reported in the
-    # README and the experiment): measured about 1.3e-3 of the amplitude.
+    # At the report's 10 deg the difference is larger but still small: measured
+    # 2.8e-3 of the amplitude, which is the O(eps^2) relative law carried up from
+    # 0.5 deg (a factor 20^2 = 400) to 0.15 %.
     d10 = _nonlinear_minus_linear(si, 10.0)
     rel10 = np.max(np.abs(d10)) / np.radians(10.0)
     print(
         f"max |nonlinear - linear| / amplitude: 0.5 deg {rel05:.3g}, "
         f"10 deg {rel10:.3g} ({np.degrees(np.max(np.abs(d10))):.4f} deg)"
     )
-    assert 1e-4 < rel10 < 5e-2
+    assert 0.9 < rel10 / (400.0 * rel05) < 1.1, (rel10, rel05)
 
 
 # ------------------------------------------------------------------ gradients

@@ -164,24 +164,35 @@ def test_routh_on_seed_and_known_cases(seed):
 
 
 def test_modal_response_matches_matrix_exponential(seed):
-    """Eqs 47-52 against expm of the hand state matrix (eqs 37-39), from initial
-    conditions with all three of alpha0, beta0 and theta'0 non-zero."""
+    """Eqs 47-52 against expm of a state matrix built in the test: central finite
+    differences of the nonlinear dimensionless equations (22-24) at the equilibrium
+    descent, from initial conditions with alpha0, beta0 and theta'0 all non-zero."""
     alpha0, beta0, rate0 = 0.1, -0.03, 0.02
     modal = kj.modal_response(seed, alpha0, beta0, rate0)
     # Initial conditions (eqs 49-51).
     np.testing.assert_allclose(float(modal.alpha(0.0)), alpha0, atol=1e-14)
     np.testing.assert_allclose(float(modal.beta(0.0)), beta0, atol=1e-14)
     np.testing.assert_allclose(float(modal.theta_rate(0.0)), rate0, atol=1e-14)
-    a_bar = np.asarray(kj.hand_linearisation(seed, dimensionless=True))
+    f = jax.jit(lambda s, y: s.dimensionless_vector_field(y))
+    y_eq = np.array([1.0, 0.0, 0.0, 0.0])  # (v_x, v_y, omega, theta): straight descent
+    np.testing.assert_allclose(np.asarray(f(seed, y_eq)), 0.0, atol=1e-14)
+    h = 1e-5
+    cols = [(np.asarray(f(seed, y_eq + h * e)) - np.asarray(f(seed, y_eq - h * e)))
+            / (2 * h)
+            for e in np.eye(4)]  # fmt: skip
+    a_fd = np.stack(cols, axis=1)
     # Deviation of the model state (v_x, v_y, omega, theta) from (1, 0, 0, 0).
     dy0 = np.array([0.0, beta0 - (alpha0 + beta0), rate0, alpha0 + beta0])
     tau = np.linspace(0.0, 60.0, 13)
-    for t, th, al in zip(
-        tau, np.asarray(modal.theta(tau)), np.asarray(modal.alpha(tau)), strict=True
-    ):
-        dy = scipy.linalg.expm(a_bar * t) @ dy0
-        np.testing.assert_allclose(th, dy[3], atol=1e-12)
-        np.testing.assert_allclose(al, -dy[1], atol=1e-12)  # v_y = -alpha
+    th_ref, al_ref = [], []
+    for t in tau:
+        dy = scipy.linalg.expm(a_fd * t) @ dy0
+        th_ref.append(dy[3])
+        al_ref.append(-dy[1])  # v_y = -alpha
+    # Measured: 2.4e-11 (the finite-difference error of the matrix, O(h^2)).
+    np.testing.assert_allclose(np.asarray(modal.theta(tau)), th_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(modal.alpha(tau)), al_ref, rtol=0, atol=1e-9)
+    assert np.ptp(th_ref) > 0.05  # a real response
 
 
 # --------------------------------------------------------------- the report's numbers
