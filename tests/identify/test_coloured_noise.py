@@ -81,12 +81,14 @@ def test_fit_equals_direct_gls_and_its_covariance(gaps):
     cov = np.linalg.inv(D.T @ Ci_D)
     # the model is x0 + v0 t + c0 t^2/2 + c1 t^3/6 exactly: GLS in closed form
     p = cov @ (Ci_D.T @ x[m])
-    np.testing.assert_allclose(res.values, p, rtol=1e-6, atol=1e-8)
-    np.testing.assert_allclose(res.uncertainty.covariance, cov, rtol=1e-6)
-    # the whitened residuals are white: the coloured correction hardly moves the bound
-    np.testing.assert_allclose(
-        res.uncertainty.std_coloured, res.uncertainty.std, rtol=0.5
-    )
+    # Measured: 3e-10 relative (1.5e-8 with gaps) and 3e-13 for the covariance.
+    np.testing.assert_allclose(res.values, p, rtol=1e-6 if gaps else 1e-8, atol=0)
+    np.testing.assert_allclose(res.uncertainty.covariance, cov, rtol=1e-11)
+    # The whitened residuals are white: the Morelli-Klein correction moves the bound
+    # by its sampling scatter only (measured 0.83 - 1.01); a fit that ignores the
+    # colour gets 1.34 here.
+    ratio = res.uncertainty.std_coloured / res.uncertainty.std
+    assert np.all(np.abs(ratio - 1) < 0.2), ratio
 
 
 def test_monte_carlo_scatter_matches_the_gls_bound_and_not_the_white_one():

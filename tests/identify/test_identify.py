@@ -116,11 +116,13 @@ def test_recovery_and_exact_crb(base_fit):
     z = np.concatenate([log["x"].values[:, 0] / SIG, log["v"].values[:, 0] / 0.02])
     # remove the known-free part: the model is exactly D @ p
     p_ls, *_ = np.linalg.lstsq(D, z, rcond=None)
-    np.testing.assert_allclose(res.values, p_ls, rtol=1e-6, atol=1e-7)
+    # Measured: 1e-11 relative (values), 5e-13 (covariance), 1.2e-12 absolute on
+    # Jacobian entries up to 400.
+    np.testing.assert_allclose(res.values, p_ls, rtol=1e-9, atol=0)
     cov_exact = np.linalg.inv(D.T @ D)
-    np.testing.assert_allclose(res.uncertainty.covariance, cov_exact, rtol=1e-5)
+    np.testing.assert_allclose(res.uncertainty.covariance, cov_exact, rtol=1e-11)
     # The residual Jacobian is minus the design matrix.
-    np.testing.assert_allclose(res.jacobian, -D, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(res.jacobian, -D, rtol=0, atol=1e-10)
 
 
 def test_statistical_convergence_test_stops_within_its_fraction_of_a_std(base_fit):

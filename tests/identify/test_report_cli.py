@@ -53,6 +53,9 @@ def test_write_report_contents(small_fit, tmp_path):
         assert p["std"] == pytest.approx(s)
         lo, hi = p["ci95"]
         assert lo < p["value"] < hi
+        # 95 % normal interval from the corrected standard error, centred.
+        assert (lo + hi) / 2 == pytest.approx(p["value"], rel=1e-12)
+        assert (hi - lo) / 2 == pytest.approx(1.959964 * p["std_coloured"], rel=1e-6)
     ch = {c["channel"]: c for c in d["channels"]}
     assert ch["x"]["n"] == 81 - 5  # the gap is excluded
     assert ch["x"]["rms"] == pytest.approx(0.05, rel=0.25)

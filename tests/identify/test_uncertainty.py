@@ -6,6 +6,7 @@ import types
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from kitejax.identify._uncertainty import analyse, autocorrelation, coloured_middle
 
@@ -114,6 +115,13 @@ def test_analyse_crb_correlations_and_identifiability():
     assert np.allclose(np.diag(u2.correlation), 1.0)
     assert u2.ci95.shape == (3, 2)
     assert np.all(u2.ci95[:, 0] < u2.values) and np.all(u2.ci95[:, 1] > u2.values)
+    # Centred on the estimate, half-width the normal 97.5 % quantile times the
+    # corrected standard error.
+    z = scipy.stats.norm.ppf(0.975)
+    np.testing.assert_allclose(u2.ci95.mean(axis=1), u2.values, rtol=1e-14)
+    np.testing.assert_allclose(
+        np.diff(u2.ci95, axis=1)[:, 0] / 2, z * u2.std_coloured, rtol=1e-6
+    )
 
 
 def test_zero_sensitivity_is_reported():
