@@ -79,14 +79,78 @@ def test_vmap_equals_loop_and_chunks():
     assert one.ys.shape[0] == 5
 
 
+FAIL_KS = jnp.array([[0.01], [500.0], [0.03]])  # the middle one is too stiff
+FAIL_Y0 = jnp.array([1000.0, 0.0])
+
+
+def _check_failed_member(ens, singles):
+    """Member 1 failed at max_steps; members 0 and 2 equal their single runs."""
+    assert np.asarray(ens.success).tolist() == [True, False, True]
+    assert int(ens.num_steps[1]) == 60
+    # The failed member: its end time and state are where it stopped (finite, before
+    # the first save time after t0), its unreached save times and states hold inf
+    # (masked by `valid`), and nothing is NaN.
+    t_end = float(ens.t_end[1])
+    assert 0.0 < t_end < float(TS[1])
+    assert np.all(np.isfinite(np.asarray(ens.y_end[1]))) and not bool(ens.impacted[1])
+    ys1 = np.asarray(ens.ys[1])
+    assert not np.any(np.isnan(ys1))
+    np.testing.assert_array_equal(ys1[0], np.asarray(FAIL_Y0))
+    assert np.all(np.isinf(ys1[1:])) and np.all(np.isinf(np.asarray(ens.ts[1, 1:])))
+    assert np.asarray(ens.valid[1]).tolist() == [True] + [False] * (TS.size - 1)
+    # A summary over the members that succeeded is finite.
+    ok = np.asarray(ens.success)
+    assert np.all(np.isfinite(np.asarray(ens.ys)[ok]))
+    for b, tr in zip((0, 2), singles, strict=True):
+        np.testing.assert_allclose(np.asarray(ens.ys[b]), np.asarray(tr.ys), rtol=1e-12)
+        assert float(ens.t_end[b]) == float(tr.t_end) == 20.0
+
+
+def _ens_loss(kv, **kwargs):
+    """A loss over the members that succeeded (the failed one masked out)."""
+    sysb = batch_parameters(BASE, ["k"], kv[:, None])
+    tr = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, max_steps=60, **kwargs)
+    y = jnp.where(tr.success[:, None], tr.ys[:, :, 0], 0.0)
+    return jnp.sum(y**2) * 1e-6
+
+
+def _one_loss(k):
+    tr = kj.simulate(BASE.with_parameters(["k"], k[None]), FAIL_Y0, 0.0, 20.0, ts=TS,
+                     max_steps=60)  # fmt: skip
+    return jnp.sum(tr.ys[:, 0] ** 2) * 1e-6
+
+
 def test_failed_member_is_flagged_not_raised():
     # max_steps too small for the stiffest member: it fails, the others succeed.
-    sysb = batch_parameters(BASE, ["k"], jnp.array([[0.01], [500.0]]))
-    ens = simulate_ensemble(
-        sysb, jnp.array([1000.0, 0.0]), 0.0, 20.0, ts=TS, max_steps=60
-    )
-    ok = np.asarray(ens.success)
-    assert ok.tolist() == [True, False]
+    sysb = batch_parameters(BASE, ["k"], FAIL_KS)
+    singles = [
+        kj.simulate(
+            BASE.with_parameters(["k"], FAIL_KS[b]),
+            FAIL_Y0,
+            0.0,
+            20.0,
+            ts=TS,
+            max_steps=60,
+        )  # fmt: skip
+        for b in (0, 2)
+    ]
+    ens = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, max_steps=60)
+    _check_failed_member(ens, singles)
+    # Chunked (3 members in chunks of 2: padded) gives the same.
+    ch = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, max_steps=60, chunk_size=2)
+    _check_failed_member(ch, singles)
+
+
+@pytest.mark.slow
+def test_gradient_through_batch_with_a_failed_member():
+    # The good members' gradients equal their single-run gradients, the failed
+    # (masked) one is zero, nothing is NaN.
+    g = np.asarray(jax.grad(_ens_loss)(FAIL_KS[:, 0]))
+    assert g[1] == 0.0
+    for b in (0, 2):
+        gb = float(jax.grad(_one_loss)(FAIL_KS[b, 0]))
+        np.testing.assert_allclose(g[b], gb, rtol=1e-10)
+        assert abs(g[b]) > 1.0
 
 
 @pytest.mark.slow
@@ -137,6 +201,14 @@ def test_sharded_over_two_cpu_devices_equals_single_device():
         b = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, shard=False)
         np.testing.assert_allclose(np.asarray(a.ys), np.asarray(b.ys), rtol=1e-12)
         assert a.ys.shape[0] == 5
+        # A failed member under sharding (3 members over 2 devices: padded).
+        from test_ensemble import FAIL_KS, FAIL_Y0, _check_failed_member
+        import kitejax as kj
+        singles = [kj.simulate(BASE.with_parameters(["k"], FAIL_KS[b]), FAIL_Y0, 0.0,
+                               20.0, ts=TS, max_steps=60) for b in (0, 2)]
+        sysf = batch_parameters(BASE, ["k"], FAIL_KS)
+        _check_failed_member(simulate_ensemble(sysf, FAIL_Y0, 0.0, 20.0, ts=TS,
+                                               max_steps=60), singles)
         print("OK")
         """
     )
