@@ -255,33 +255,42 @@ def test_coriolis_operator_is_power_free():
 
 
 def test_kirchhoff_gradients_vs_finite_differences():
+    """Gradient of a non-linear function of nu' w.r.t. every input of Kirchhoff's
+    equations (lambda_ij, inertia, mass, r_c, the velocities, the wind and its rate,
+    the wrench) against central differences, component by component."""
     mp, Lam = _body()
+    sizes = dict(lam=21, inertia=6, mass=1, r_c=3, nu=6, wb=3, wbd=3, tau=6)
+    cuts = np.cumsum(list(sizes.values()))[:-1]
 
-    def f(params):
-        lam_upper, inertia = params
-        am = ApparentMass(lam_upper)
-        mpp = MassProperties(mp.mass, mp.r_c, inertia)
-        nu = jnp.array([5.0, 1.0, -0.5, 0.2, -0.3, 0.1])
-        wb = jnp.array([0.5, -1.0, 0.2])
-        wbd = jnp.array([0.05, 0.1, -0.02])
-        tau = jnp.array([10.0, -3.0, 2.0, 0.5, -1.0, 0.3])
-        return jnp.sum(
-            jnp.sin(kirchhoff_accelerations(mpp.matrix(), am.matrix(), nu, wb, wbd, tau))
-        )
+    @jax.jit
+    def f(x):
+        lam, inertia, mass, r_c, nu, wb, wbd, tau = jnp.split(x, cuts)
+        M_RB = MassProperties(mass[0], r_c, inertia).matrix()
+        nud = kirchhoff_accelerations(M_RB, ApparentMass(lam).matrix(), nu, wb, wbd, tau)
+        return jnp.sum(jnp.sin(nud))
 
-    up = jnp.asarray(np.asarray(Lam)[np.triu_indices(6)])
-    params = (up, mp.inertia)
-    g = jax.grad(f)(params)
-    eps = 1e-6
-    for k in range(2):
-        for i in range(params[k].shape[0]):
-            e = jnp.zeros_like(params[k]).at[i].set(eps)
-            pp = list(params)
-            pm = list(params)
-            pp[k] = params[k] + e
-            pm[k] = params[k] - e
-            fd = (f(tuple(pp)) - f(tuple(pm))) / (2 * eps)
-            np.testing.assert_allclose(float(g[k][i]), float(fd), rtol=1e-5, atol=1e-8)
+    x0 = np.concatenate([
+        np.asarray(Lam)[np.triu_indices(6)], np.asarray(mp.inertia), [float(mp.mass)],
+        np.asarray(mp.r_c), [5.0, 1.0, -0.5, 0.2, -0.3, 0.1], [0.5, -1.0, 0.2],
+        [0.05, 0.1, -0.02], [10.0, -3.0, 2.0, 0.5, -1.0, 0.3],
+    ])  # fmt: skip
+    g = np.asarray(jax.grad(f)(jnp.asarray(x0)))
+    h = 1e-4 * np.maximum(1.0, np.abs(x0))
+
+    def central(step):
+        return np.array([(float(f(x0 + e)) - float(f(x0 - e))) / (2 * hk)
+                         for e, hk in zip(np.diag(step), step, strict=True)])  # fmt: skip
+
+    fd = (4 * central(h / 2) - central(h)) / 3  # Richardson: O(h^4)
+    names = [f"{k}[{i}]" for k, n in sizes.items() for i in range(n)]
+    # Measured: 1.1e-11 at worst.
+    bad = [(nm, a, b) for nm, a, b in zip(names, g, fd, strict=True)
+           if abs(a - b) > 1e-9 * max(1.0, abs(a))]  # fmt: skip
+    assert not bad, bad
+    # Each group has a real influence here.
+    for k in sizes:
+        sel = [i for i, nm in enumerate(names) if nm.startswith(k + "[")]
+        assert np.max(np.abs(g[sel])) > 1e-4, k
 
 
 def test_mass_properties_is_a_pytree_of_leaves():

@@ -62,16 +62,25 @@ def test_single_breakpoint_is_constant():
 
 @pytest.mark.parametrize("interpolation", ["linear", "previous"])
 def test_gradients_in_values_vs_finite_differences(interpolation):
+    # A loss that is not quadratic in the controls, so that a wrong interpolation
+    # weight cannot hide in a constant second derivative.
+    def f(u):
+        return jnp.sin(2.0 * u[0]) * jnp.exp(u[1]) + u[0] ** 3
+
+    def f_u(u):  # its gradient by hand
+        return np.array([2 * np.cos(2 * u[0]) * np.exp(u[1]) + 3 * u[0] ** 2,
+                         np.sin(2 * u[0]) * np.exp(u[1])])  # fmt: skip
+
     def loss(values, t):
-        ctrl = ControlSchedule(TS, values[0], values[1], interpolation=interpolation)
-        u = ctrl(t)
-        return u[0] ** 2 + 3.0 * u[1]
+        return f(
+            ControlSchedule(TS, values[0], values[1], interpolation=interpolation)(t)
+        )
 
     vals = np.stack([D, DD])
     g = jax.jit(jax.grad(loss))
     jloss = jax.jit(loss)
     h = 1e-6
-    for t in [0.4, 2.5, 3.2, 8.0]:
+    for t in [0.4, 1.0, 2.5, 3.2, 5.9, 8.0]:
         grad = np.asarray(g(vals, t))
         num = np.zeros_like(grad)
         for i in range(2):
@@ -81,7 +90,16 @@ def test_gradients_in_values_vs_finite_differences(interpolation):
                 num[i, j] = (float(jloss(vals + e, t)) - float(jloss(vals - e, t))) / (
                     2 * h
                 )
-        np.testing.assert_allclose(grad, num, atol=1e-8)
+        np.testing.assert_allclose(grad, num, rtol=0, atol=1e-8)
+        # Closed form: f'(u(t)) times each breakpoint's interpolation weight (hat
+        # functions for linear, the held breakpoint for previous).
+        if interpolation == "linear":
+            w = np.array([np.interp(t, TS, e) for e in np.eye(TS.size)])
+            u = np.array([np.interp(t, TS, D), np.interp(t, TS, DD)])
+        else:
+            w = np.eye(TS.size)[max(0, np.searchsorted(TS, t, side="right") - 1)]
+            u = vals[:, max(0, np.searchsorted(TS, t, side="right") - 1)]
+        np.testing.assert_allclose(grad, np.outer(f_u(u), w), rtol=1e-12, atol=1e-14)
 
 
 def test_time_derivative_of_linear_schedule():
