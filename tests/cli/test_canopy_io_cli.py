@@ -99,6 +99,48 @@ def test_fit_table_is_skipped(text):
     assert float(sysm.get_parameters(["lambda_11"])[0]) == 82.03
 
 
+_RIGID_PAYLOAD = (
+    'kind = "rigid"\nmass = 100.0\nposition = [0.4, 0.0, 0.0]\n'
+    "inertia_cm = [4.17, 7.4, 7.4, 0.0, 0.0, 0.0]\n"
+)
+
+
+def _controls_table(text, body):
+    a = text.index("[controls]")
+    b = text.index("[simulate]")
+    return text[:a] + "[controls]\n" + body + "\n" + text[b:]
+
+
+def test_point_payload_and_constant_or_no_controls(text):
+    pt = 'kind = "point"\nmass = 100.0\nposition = [0.4, 0.0, 0.2]\n'
+    point = _replace(text, _RIGID_PAYLOAD, pt)
+    point = _controls_table(point, 'kind = "constant"\ndelta = 0.2\ndelta_delta = -0.05')
+    sysm = _load(point)
+    # Canopy (6 kg at -4.5 m, inertia about O) + a point mass at (0.4, 0, 0.2).
+    np.testing.assert_allclose(float(sysm.body.mass), 106.0, rtol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(sysm.body.r_c), [(-27.0 + 40.0) / 106.0, 0.0, 20.0 / 106.0]
+    )
+    x, z = 0.4, 0.2
+    np.testing.assert_allclose(
+        np.asarray(sysm.body.inertia),
+        [43.5 + 100 * z * z, 161.5 + 100 * (x * x + z * z), 129.5 + 100 * x * x,
+         0.0, 100 * x * z, 0.0],
+        rtol=1e-14,
+    )  # fmt: skip
+    case = load_case(loads_toml(point, "p.toml"))
+    for t in (0.0, 55.0):
+        np.testing.assert_allclose(np.asarray(case.controls(t)), [0.2, -0.05])
+    assert case.controls.jump_times() is None
+    # A point payload has no inertia of its own: inertia_cm is an unknown key.
+    with pytest.raises(ConfigError, match=r"unknown key 'inertia_cm'"):
+        _load(_replace(text, 'kind = "rigid"', 'kind = "point"'))
+    none = _controls_table(text, 'kind = "none"')
+    assert load_case(loads_toml(none, "n.toml")).controls is None
+    with pytest.raises(ConfigError, match=r"unknown key 'delta'"):
+        load_case(loads_toml(_controls_table(text, 'kind = "none"\ndelta = 0.1'), "n"))
+
+
 def test_other_presets(text):
     axi = _replace(
         text,

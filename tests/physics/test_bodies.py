@@ -168,6 +168,78 @@ def test_apparent_mass_presets_and_names():
     assert float(refs["lambda_26"].where(am)[refs["lambda_26"].index]) == 1.5
 
 
+_ONE = [
+    "lambda_11",
+    "lambda_12",
+    "lambda_16",
+    "lambda_22",
+    "lambda_26",
+    "lambda_66",
+    "lambda_33",
+    "lambda_34",
+    "lambda_35",
+    "lambda_44",
+    "lambda_45",
+    "lambda_55",
+]
+_TWO = ["lambda_11", "lambda_22", "lambda_26", "lambda_66", "lambda_33", "lambda_35",
+        "lambda_44", "lambda_55"]  # fmt: skip
+
+
+def _mirror(axis):
+    """6x6 mirror of (v, w) through the plane normal to body `axis` (w a pseudo-vector:
+    det(M) M w)."""
+    M = np.eye(3)
+    M[axis, axis] = -1.0
+    return np.block([[M, np.zeros((3, 3))], [np.zeros((3, 3)), -M]])
+
+
+@pytest.mark.parametrize("preset, names", [("one_plane", _ONE), ("two_plane", _TWO)])
+def test_apparent_mass_preset_contents(preset, names):
+    """Each preset puts every given entry at (i, j) and (j, i) and nothing elsewhere;
+    the result has the preset's symmetry (mirror z -> -z; two-plane also y -> -y) and
+    every entry outside the preset is rejected."""
+    vals = {n: 1.0 + k for k, n in enumerate(names)}
+    L = np.asarray(getattr(ApparentMass, preset)(**vals).matrix())
+    expected = np.zeros((6, 6))
+    for n, v in vals.items():
+        i, j = int(n[7]) - 1, int(n[8]) - 1
+        expected[i, j] = expected[j, i] = v
+    np.testing.assert_array_equal(L, expected)
+    mirrors = [_mirror(2)] + ([_mirror(1)] if preset == "two_plane" else [])
+    for T in mirrors:
+        np.testing.assert_array_equal(T @ L @ T, L)
+    if preset == "one_plane":  # the seed's matrix is not symmetric about x-z
+        assert not np.array_equal(_mirror(1) @ L @ _mirror(1), L)
+    for n in set(LAMBDA_NAMES) - set(names):
+        with pytest.raises(ValueError, match=f"{n} is zero by symmetry"):
+            getattr(ApparentMass, preset)(**{n: 1.0})
+
+
+def test_axisymmetric_preset_contents():
+    A = np.asarray(
+        ApparentMass.axisymmetric(
+            lambda_11=3.0, lambda_22=2.0, lambda_26=0.7, lambda_44=0.4, lambda_55=5.0
+        ).matrix()
+    )
+    expected = np.zeros((6, 6))
+    for (i, j), v in {
+        (0, 0): 3.0,
+        (1, 1): 2.0,
+        (2, 2): 2.0,
+        (1, 5): 0.7,
+        (2, 4): -0.7,
+        (3, 3): 0.4,
+        (4, 4): 5.0,
+        (5, 5): 5.0,
+    }.items():
+        expected[i, j] = expected[j, i] = v  # fmt: skip
+    np.testing.assert_array_equal(A, expected)
+    # Both mirrors leave it unchanged (rotations about x: the test above).
+    for T in (_mirror(1), _mirror(2)):
+        np.testing.assert_array_equal(T @ A @ T, A)
+
+
 def test_check_spd_messages_and_traced():
     M = np.diag([1.0, 2.0, -0.5, 1.0, 1.0, 1.0])
     labels = ("u", "v", "w", "p", "q", "r")
