@@ -374,13 +374,14 @@ def test_canopy_system_provides_every_rigid_sensor(canopy):
     ms = [measurement_for(_channel(k, meta={"ground_altitude_msl": 100.0}), canopy)
           for k in kinds]  # fmt: skip
     # One compilation for the outputs and all the models.
-    out, gots = eqx.filter_jit(
-        lambda s, y: (s.outputs(0.0, y, None), [m(s, 0.0, y, None) for m in ms])
+    f, gots = eqx.filter_jit(
+        lambda s, y: (s.vector_field(0.0, y, None), [m(s, 0.0, y, None) for m in ms])
     )(canopy, y)
     R = np.asarray(quat_to_dcm(y[3:7]))
-    w, wd = np.asarray(y[10:13]), np.asarray(out["omega_dot_body"])
-    # Acceleration of the lever-arm point, body axes: a_O + w' x r + w x (w x r).
-    a_P = (np.asarray(out["accel_body"]) + np.cross(wd, R_LEVER)
+    v, w, wd = np.asarray(y[7:10]), np.asarray(y[10:13]), np.asarray(f[10:13])
+    # Acceleration of the lever-arm point from the state derivative (not from the
+    # system's outputs), body axes: v' + w x v + w' x r + w x (w x r).
+    a_P = (np.asarray(f[7:10]) + np.cross(w, v) + np.cross(wd, R_LEVER)
            + np.cross(w, np.cross(w, R_LEVER)))  # fmt: skip
     g_b = R.T @ np.array([0.0, 0.0, float(canopy.g)])
     h_s = 900.0 - (R @ R_LEVER)[2]

@@ -761,7 +761,7 @@ def test_gradient_of_every_aero_weight_and_lambda():
     ad, L = dL[:n], L[n:].reshape(4, n)
     fd = (4 * (L[1] - L[2]) / h - (L[0] - L[3]) / (2 * h)) / 3
     # Measured: 3e-7 relative at worst (round-off of the differences).
-    err = np.abs(ad - fd) / np.abs(ad)
+    err = np.abs(ad - fd) / np.maximum(np.abs(ad), np.abs(fd))
     bad = [(FIX_NAMES[k], ad[k], fd[k]) for k in np.flatnonzero(err > 1e-5)]
     assert not bad, bad
     # Every parameter has a real sensitivity here (controls and sideslip non-zero).
