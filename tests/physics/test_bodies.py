@@ -77,7 +77,13 @@ def test_point_mass_inertia_and_parallel_axis():
     Jcloud = mk * np.array([np.sum(y * y + z * z), np.sum(x * x + z * z),
                             np.sum(x * x + y * y), np.sum(x * y), np.sum(x * z),
                             np.sum(y * z)])  # fmt: skip
-    np.testing.assert_allclose(np.asarray(props.inertia), Jcloud, rtol=1e-3)
+    # The midpoint cloud of n = 20 cells per axis has the second moment
+    # (a^2 / 12)(1 - 1/n^2) per axis exactly (the means and cross moments are exact):
+    # the box inertia about its cm is biased by exactly -Jbox_cm / n^2.
+    n = g.size
+    np.testing.assert_allclose(
+        np.asarray(props.inertia) - Jbox_cm / n**2, Jcloud, rtol=1e-13, atol=1e-15
+    )
     np.testing.assert_allclose(np.asarray(props.r_c), r, rtol=1e-12)
 
 
@@ -160,6 +166,78 @@ def test_apparent_mass_presets_and_names():
     refs = am.parameter_refs(lambda s: s)
     assert tuple(refs) == LAMBDA_NAMES
     assert float(refs["lambda_26"].where(am)[refs["lambda_26"].index]) == 1.5
+
+
+_ONE = [
+    "lambda_11",
+    "lambda_12",
+    "lambda_16",
+    "lambda_22",
+    "lambda_26",
+    "lambda_66",
+    "lambda_33",
+    "lambda_34",
+    "lambda_35",
+    "lambda_44",
+    "lambda_45",
+    "lambda_55",
+]
+_TWO = ["lambda_11", "lambda_22", "lambda_26", "lambda_66", "lambda_33", "lambda_35",
+        "lambda_44", "lambda_55"]  # fmt: skip
+
+
+def _mirror(axis):
+    """6x6 mirror of (v, w) through the plane normal to body `axis` (w a pseudo-vector:
+    det(M) M w)."""
+    M = np.eye(3)
+    M[axis, axis] = -1.0
+    return np.block([[M, np.zeros((3, 3))], [np.zeros((3, 3)), -M]])
+
+
+@pytest.mark.parametrize("preset, names", [("one_plane", _ONE), ("two_plane", _TWO)])
+def test_apparent_mass_preset_contents(preset, names):
+    """Each preset puts every given entry at (i, j) and (j, i) and nothing elsewhere;
+    the result has the preset's symmetry (mirror z -> -z; two-plane also y -> -y) and
+    every entry outside the preset is rejected."""
+    vals = {n: 1.0 + k for k, n in enumerate(names)}
+    L = np.asarray(getattr(ApparentMass, preset)(**vals).matrix())
+    expected = np.zeros((6, 6))
+    for n, v in vals.items():
+        i, j = int(n[7]) - 1, int(n[8]) - 1
+        expected[i, j] = expected[j, i] = v
+    np.testing.assert_array_equal(L, expected)
+    mirrors = [_mirror(2)] + ([_mirror(1)] if preset == "two_plane" else [])
+    for T in mirrors:
+        np.testing.assert_array_equal(T @ L @ T, L)
+    if preset == "one_plane":  # the seed's matrix is not symmetric about x-z
+        assert not np.array_equal(_mirror(1) @ L @ _mirror(1), L)
+    for n in set(LAMBDA_NAMES) - set(names):
+        with pytest.raises(ValueError, match=f"{n} is zero by symmetry"):
+            getattr(ApparentMass, preset)(**{n: 1.0})
+
+
+def test_axisymmetric_preset_contents():
+    A = np.asarray(
+        ApparentMass.axisymmetric(
+            lambda_11=3.0, lambda_22=2.0, lambda_26=0.7, lambda_44=0.4, lambda_55=5.0
+        ).matrix()
+    )
+    expected = np.zeros((6, 6))
+    for (i, j), v in {
+        (0, 0): 3.0,
+        (1, 1): 2.0,
+        (2, 2): 2.0,
+        (1, 5): 0.7,
+        (2, 4): -0.7,
+        (3, 3): 0.4,
+        (4, 4): 5.0,
+        (5, 5): 5.0,
+    }.items():
+        expected[i, j] = expected[j, i] = v  # fmt: skip
+    np.testing.assert_array_equal(A, expected)
+    # Both mirrors leave it unchanged (rotations about x: the test above).
+    for T in (_mirror(1), _mirror(2)):
+        np.testing.assert_array_equal(T @ A @ T, A)
 
 
 def test_check_spd_messages_and_traced():
@@ -249,33 +327,42 @@ def test_coriolis_operator_is_power_free():
 
 
 def test_kirchhoff_gradients_vs_finite_differences():
+    """Gradient of a non-linear function of nu' w.r.t. every input of Kirchhoff's
+    equations (lambda_ij, inertia, mass, r_c, the velocities, the wind and its rate,
+    the wrench) against central differences, component by component."""
     mp, Lam = _body()
+    sizes = dict(lam=21, inertia=6, mass=1, r_c=3, nu=6, wb=3, wbd=3, tau=6)
+    cuts = np.cumsum(list(sizes.values()))[:-1]
 
-    def f(params):
-        lam_upper, inertia = params
-        am = ApparentMass(lam_upper)
-        mpp = MassProperties(mp.mass, mp.r_c, inertia)
-        nu = jnp.array([5.0, 1.0, -0.5, 0.2, -0.3, 0.1])
-        wb = jnp.array([0.5, -1.0, 0.2])
-        wbd = jnp.array([0.05, 0.1, -0.02])
-        tau = jnp.array([10.0, -3.0, 2.0, 0.5, -1.0, 0.3])
-        return jnp.sum(
-            jnp.sin(kirchhoff_accelerations(mpp.matrix(), am.matrix(), nu, wb, wbd, tau))
-        )
+    @jax.jit
+    def f(x):
+        lam, inertia, mass, r_c, nu, wb, wbd, tau = jnp.split(x, cuts)
+        M_RB = MassProperties(mass[0], r_c, inertia).matrix()
+        nud = kirchhoff_accelerations(M_RB, ApparentMass(lam).matrix(), nu, wb, wbd, tau)
+        return jnp.sum(jnp.sin(nud))
 
-    up = jnp.asarray(np.asarray(Lam)[np.triu_indices(6)])
-    params = (up, mp.inertia)
-    g = jax.grad(f)(params)
-    eps = 1e-6
-    for k in range(2):
-        for i in range(params[k].shape[0]):
-            e = jnp.zeros_like(params[k]).at[i].set(eps)
-            pp = list(params)
-            pm = list(params)
-            pp[k] = params[k] + e
-            pm[k] = params[k] - e
-            fd = (f(tuple(pp)) - f(tuple(pm))) / (2 * eps)
-            np.testing.assert_allclose(float(g[k][i]), float(fd), rtol=1e-5, atol=1e-8)
+    x0 = np.concatenate([
+        np.asarray(Lam)[np.triu_indices(6)], np.asarray(mp.inertia), [float(mp.mass)],
+        np.asarray(mp.r_c), [5.0, 1.0, -0.5, 0.2, -0.3, 0.1], [0.5, -1.0, 0.2],
+        [0.05, 0.1, -0.02], [10.0, -3.0, 2.0, 0.5, -1.0, 0.3],
+    ])  # fmt: skip
+    g = np.asarray(jax.grad(f)(jnp.asarray(x0)))
+    h = 1e-4 * np.maximum(1.0, np.abs(x0))
+
+    def central(step):
+        return np.array([(float(f(x0 + e)) - float(f(x0 - e))) / (2 * hk)
+                         for e, hk in zip(np.diag(step), step, strict=True)])  # fmt: skip
+
+    fd = (4 * central(h / 2) - central(h)) / 3  # Richardson: O(h^4)
+    names = [f"{k}[{i}]" for k, n in sizes.items() for i in range(n)]
+    # Measured: 1.1e-11 at worst.
+    bad = [(nm, a, b) for nm, a, b in zip(names, g, fd, strict=True)
+           if abs(a - b) > 1e-9 * max(1.0, abs(a))]  # fmt: skip
+    assert not bad, bad
+    # Each group has a real influence here.
+    for k in sizes:
+        sel = [i for i, nm in enumerate(names) if nm.startswith(k + "[")]
+        assert np.max(np.abs(g[sel])) > 1e-4, k
 
 
 def test_mass_properties_is_a_pytree_of_leaves():
