@@ -82,6 +82,7 @@ from .physics._frames import (
     euler321_to_dcm,
     quat_conjugate,
     quat_from_euler321,
+    quat_from_rotation_vector,
     quat_from_seed_angles,
     quat_kinematics,
     quat_multiply,
@@ -188,6 +189,7 @@ from .identify._fit import (
     FitError,
     FitRecord,
     FitResult,
+    FitWarning,
     ParameterSpec,
     fit,
 )

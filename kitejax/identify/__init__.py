@@ -10,6 +10,7 @@ from ._equation_error import savgol as savgol
 from ._fit import FitError as FitError
 from ._fit import FitRecord as FitRecord
 from ._fit import FitResult as FitResult
+from ._fit import FitWarning as FitWarning
 from ._fit import ParameterSpec as ParameterSpec
 from ._fit import fit as fit
 from ._measurement import AbstractMeasurement as AbstractMeasurement

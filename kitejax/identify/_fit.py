@@ -38,7 +38,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import jax
@@ -47,7 +48,14 @@ import numpy as np
 
 from ..systems._base import AbstractSystem
 from ._equation_error import equation_error_start
-from ._parameters import ParameterSpec, make_unknowns, resolve_parameters
+from ._parameters import (
+    ParameterSpec,
+    _tie_text,
+    initial_state_names,
+    make_unknowns,
+    resolve_parameters,
+    resolve_ties,
+)
 from ._problem import (
     _LSQFn,
     _nonfinite_channels,
@@ -63,6 +71,7 @@ from ._records import (
     _noise_residual,
     _RecordSet,
     _rms,
+    initial_state_warnings,
     prepare_records,
     record_grids,
 )
@@ -83,11 +92,17 @@ __all__ = [
     "FitError",
     "FitRecord",
     "FitResult",
+    "FitWarning",
     "ParameterSpec",
     "equation_error_start",
     "fit",
     "resolve_parameters",
 ]
+
+
+class FitWarning(UserWarning):
+    """Something a fit noticed and went on with: a broken preset tie, an estimate on a
+    bound, an initial state far from the log (also in `FitResult.warnings`)."""
 
 
 class FitError(RuntimeError):
@@ -117,6 +132,12 @@ class FitResult:
     - `n_iterations`, `n_evaluations` (model evaluations with Jacobian), `wall_time`.
     - `covariance`, `covariance_coloured`, ... are filled by
       `kitejax.identify.analyse` (called by `fit` unless `uncertainty=False`).
+    - `ties`: per free parameter that drives tied ones, the tie as text
+      (`"lambda_22 -> lambda_22, lambda_33"`).
+    - `on_bound`: per free parameter `"lower"`, `"upper"` or None: the estimate sits
+      on that bound (within 0.1 standard errors, or 1e-3 of its start distance).
+    - `warnings`: what the fit noticed beyond identifiability: broken ties, estimates
+      on a bound, an initial state far from the log.
     """
 
     names: list[str]
@@ -144,6 +165,9 @@ class FitResult:
     gradient_cosine: float = float("nan")
     uncertainty: Any = None
     extra: dict = dataclasses.field(default_factory=dict)
+    ties: dict[str, str] = dataclasses.field(default_factory=dict)
+    on_bound: list = dataclasses.field(default_factory=list)
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -182,6 +206,8 @@ def fit(
     learning_rate: float = 1e-2,
     fd_step: float | None = None,
     start: Literal["given", "equation-error"] = "given",
+    ties: bool | Mapping[str, Mapping[str, float] | None] | None = None,
+    free_initial: bool = False,
     uncertainty: bool = True,
     throw: bool = False,
     progress: Callable[[str], None] | bool | None = None,
@@ -237,6 +263,15 @@ def fit(
     - `uncertainty`: run `kitejax.identify._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
       result with a non-converged status.
+    - `ties`: preset ties between system parameters (see
+      `kitejax.identify._parameters.resolve_ties`): `None` (default) keeps the
+      system's (freeing `lambda_22` of an axisymmetric apparent mass moves
+      `lambda_33` with it), `False` drops them, a mapping `name -> {name: coefficient}`
+      adds or replaces ties and `name -> None` removes one. Freeing a tied parameter
+      separately unties it; every broken preset tie is a warning.
+    - `free_initial`: also free the whole initial state of every record (position,
+      velocity, rates, and the attitude as `y0.attitude[0..2]`: a rotation about the
+      body axes from the given start attitude) where the free list does not name it.
     - `progress`: callable receiving one line per iteration, `True` for stderr, `None`/
       `False` for silence.
 
@@ -272,11 +307,17 @@ def fit(
     )
     say = _default_progress if progress is True else (progress or (lambda m: None))
 
+    free = _free_list(system, free, free_initial)
     rs = prepare_records(system, records)
     if opts.start == "equation-error":
         system = _equation_error_system(system, rs, free, say)
     resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
-    setup = _set_up(system, rs, resolved, cfg, opts)
+    links, notes = resolve_ties(system, resolved, ties)
+    notes += initial_state_warnings(system, rs)
+    for msg in notes:
+        say(f"warning: {msg}")
+        warnings.warn(msg, FitWarning, stacklevel=2)
+    setup = _set_up(system, rs, resolved, links, cfg, opts)
     progress_ = _start_noise(setup, opts, say)
     progress_ = _horizon_stages(setup, progress_, opts, say)
     progress_ = _outer_iterations(setup, progress_, opts, say)
@@ -292,6 +333,7 @@ def fit(
         from ._uncertainty import analyse
 
         result.uncertainty = analyse(result)
+    result.warnings = notes + _bound_warnings(result)
     result.wall_time = time.perf_counter() - t_start
     if opts.throw and result.status != "converged":
         raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
@@ -411,20 +453,33 @@ def _equation_error_system(system, rs: _RecordSet, free, say) -> AbstractSystem:
     return system
 
 
-def _set_up(system, rs: _RecordSet, resolved, cfg: _SimConfig, opts) -> _Setup:
+def _set_up(system, rs: _RecordSet, resolved, links, cfg: _SimConfig, opts) -> _Setup:
     """Stage: the record data and weights, the unknowns and the residual problem.
 
     **Arguments:**
 
     - `system`: the system at the start values; `rs`: the `_RecordSet`.
-    - `resolved`: the output of [`resolve_parameters`][].
+    - `resolved`: the output of [`resolve_parameters`][]; `links`: the ties of the
+      free system parameters (from `resolve_ties`).
     - `cfg`: the `_SimConfig`; `opts`: the `_FitOptions`.
 
-    **Returns:** the `_Setup`.
+    **Returns:** the `_Setup`. Raises `ValueError` when the start values describe an
+    inadmissible system (`AbstractSystem.admissible`).
     """
+    adm = system.admissible()
+    if adm is not None and not bool(adm):
+        raise ValueError(
+            f"the start values describe an inadmissible {type(system).__name__} (a "
+            f"non-positive mass or inertia, a negative apparent-mass diagonal or a "
+            f"total mass matrix that is not positive definite); fix the start values"
+        )
     datas, spans, seg_states = record_grids(system, rs, cfg)
-    root = make_root(system, rs.measurements, rs.y0s, seg_states)
-    unknowns = make_unknowns(resolved, root, seg_states, datas)
+    att = [
+        any(kind == "attitude" and k == j for _, kind, k, _, _ in resolved)
+        for j in range(len(rs.records))
+    ]
+    root = make_root(system, rs.measurements, rs.y0s, seg_states, att)
+    unknowns = make_unknowns(resolved, root, seg_states, datas, links)
     problem, theta0 = make_problem(root, datas, unknowns, cfg)
     fd_step = opts.fd_step
     if fd_step is None:
@@ -725,7 +780,7 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
         residuals=residuals,
         predictions=predictions,
         system=root_fin.system,
-        y0s=[np.asarray(y) for y in root_fin.y0s],
+        y0s=[np.asarray(root_fin.initial_state(k)) for k in range(len(rs.records))],
         measurements=list(root_fin.measurements),
         history=st.history,
         n_iterations=st.iterations,
@@ -743,6 +798,11 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
     result.extra["free_specs"] = [
         ParameterSpec(f) if isinstance(f, str) else f for f in free
     ]
+    result.ties = {
+        u.name: _tie_text(u.name, {u.name: 1.0, **dict(u.tied)})
+        for u in unknowns
+        if u.tied
+    }
     return result
 
 
@@ -778,3 +838,38 @@ def _unpad(setup: _Setup, preds, n_rows: int):
         layout.append((-1, "#prior", off, n_rows - poff, 1))
         keep.append(np.arange(poff, n_rows))
     return residuals, predictions, layout, np.concatenate(keep)
+
+
+def _free_list(system, free, free_initial: bool) -> list:
+    """The free list, with the whole initial state added for `free_initial`."""
+    free = list(free)
+    if not free_initial:
+        return free
+    given = {f if isinstance(f, str) else f.name for f in free}
+    return free + [n for n in initial_state_names(system) if n not in given]
+
+
+def _bound_warnings(result: FitResult) -> list[str]:
+    """Flag the estimates that sit on a bound (sets `result.on_bound`).
+
+    On a bound: within a tenth of a standard error of it, or within 1e-3 of the
+    start's distance from it (a log or logistic transform approaches a bound only as its
+    coordinate runs away, so the estimate is then set by the bound, not the data)."""
+    problem = result.extra["problem"]
+    u_std = result.uncertainty.std if result.uncertainty is not None else None
+    result.on_bound = [None] * result.n_physical
+    out = []
+    for i, u in enumerate(problem.unknowns[: result.n_physical]):
+        v = float(result.values[i])
+        se = float(u_std[i]) if u_std is not None else 0.0
+        for side, b in (("lower", u.lower), ("upper", u.upper)):
+            if not math.isfinite(b):
+                continue
+            dist, d0 = abs(v - b), abs(u.start - b)
+            if dist <= 1e-3 * d0 or (math.isfinite(se) and dist <= 0.1 * se):
+                result.on_bound[i] = side
+                out.append(
+                    f"{u.name!r} = {v:.6g} sits on its {side} bound {b:.6g} (standard "
+                    f"error {se:.3g}): the bound, not the data, sets it"
+                )
+    return out

@@ -29,7 +29,7 @@ from jaxtyping import Array
 from ..systems._base import AbstractSystem, ParamRef
 from ._records import FitRecord
 
-__all__ = ["ParameterSpec", "resolve_parameters"]
+__all__ = ["ParameterSpec", "resolve_parameters", "resolve_ties"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +92,7 @@ class _Unknown:
     # the same structure (e.g. a batch of noise realisations) share one compilation.
     where: Callable[[Any], Array] = dataclasses.field(compare=False)
     index: tuple[int, ...]
-    kind: str  # "system", "measurement", "y0", "segment"
+    kind: str  # "system", "measurement", "y0", "attitude", "segment"
     record: int  # -1 for shared
     transform: str  # "identity", "log", "upperlog", "logistic"
     lower: float = dataclasses.field(compare=False)
@@ -101,6 +101,10 @@ class _Unknown:
     scale: float = dataclasses.field(compare=False, default=1.0)
     prior_mean: float | None = None
     prior_sigma: float | None = None
+    # Ties: the other parameters this unknown sets, `(name, coefficient)` (compared),
+    # and their `(where, index)` in the root (not compared, as `where`).
+    tied: tuple[tuple[str, float], ...] = ()
+    tied_refs: tuple = dataclasses.field(compare=False, default=())
 
     # Constants (a, b) of the map theta -> physical value; they are passed to the
     # traced code as arrays (see `_Problem.tr_a/tr_b`), so that fits differing only in
@@ -181,6 +185,10 @@ def _state_aliases(system: AbstractSystem) -> dict[str, int]:
 
 
 def _parse_y0(name: str, system: AbstractSystem, n: int) -> int | None:
+    """The state index of an initial-state name (`"y0[i]"`, `"y0.<state>"`), or None
+    for another name. Raw attitude-quaternion entries are refused (their norm and sign
+    are not identifiable): the initial attitude is freed as `"y0.attitude[i]"`."""
+    i = None
     m = re.fullmatch(r"y0\[(\d+)\]", name)
     if m:
         i = int(m.group(1))
@@ -188,17 +196,55 @@ def _parse_y0(name: str, system: AbstractSystem, n: int) -> int | None:
             raise ValueError(
                 f"parameter {name!r}: the state has {n} entries (y0[0]..y0[{n - 1}])"
             )
-        return i
-    if name.startswith("y0."):
+    elif name.startswith("y0."):
         aliases = _state_aliases(system)
         key = name[3:]
         if key not in aliases:
+            att = "y0.attitude[0..2], " if system.attitude_slice() is not None else ""
             raise ValueError(
-                f"unknown initial-state name {name!r}; known: "
+                f"unknown initial-state name {name!r}; known: {att}"
                 f"{['y0.' + a for a in aliases]} or y0[0]..y0[{n - 1}]"
             )
-        return aliases[key]
-    return None
+        i = aliases[key]
+    qs = system.attitude_slice()
+    if i is not None and qs is not None and qs.start <= i < qs.stop:
+        raise ValueError(
+            f"parameter {name!r} is an entry of the attitude quaternion: free the "
+            f"initial attitude as 'y0.attitude[0]', 'y0.attitude[1]', 'y0.attitude[2]' "
+            f"(a rotation from the start attitude about the body axes, rad; the table "
+            f"shows degrees) instead of raw quaternion entries"
+        )
+    return i
+
+
+def _parse_attitude(name: str, system: AbstractSystem) -> int | None:
+    """The axis of an initial-attitude name `"y0.attitude[i]"` (0..2), or None."""
+    m = re.fullmatch(r"y0\.attitude\[(\d+)\]", name)
+    if not m:
+        return None
+    if system.attitude_slice() is None:
+        raise ValueError(
+            f"parameter {name!r}: {type(system).__name__} has no attitude quaternion"
+        )
+    i = int(m.group(1))
+    if i > 2:
+        raise ValueError(f"parameter {name!r}: the axes are y0.attitude[0..2]")
+    return i
+
+
+def initial_state_names(system: AbstractSystem) -> list[str]:
+    """The free names of the whole initial state: every state entry by its alias
+    (position, velocity, rates, ...) with the attitude quaternion replaced by the
+    three rotation angles `y0.attitude[0..2]`."""
+    qs = system.attitude_slice()
+    out = []
+    for a, i in _state_aliases(system).items():
+        if qs is not None and qs.start <= i < qs.stop:
+            if i == qs.start:
+                out += [f"y0.attitude[{j}]" for j in range(3)]
+            continue
+        out.append(f"y0.{a}")
+    return out
 
 
 def resolve_parameters(
@@ -242,6 +288,11 @@ def resolve_parameters(
                 )
             out.append((s, "system", -1, sys_refs[base], base))
             continue
+        a = _parse_attitude(base, system)
+        if a is not None:
+            for k in rec_ids:
+                out.append((s, "attitude", k, a, f"{base}#{k}" if multi else base))
+            continue
         i = _parse_y0(base, system, n)
         if i is not None:
             for k in rec_ids:
@@ -280,7 +331,7 @@ def resolve_parameters(
     return out
 
 
-def make_unknowns(resolved, root, seg_states, datas) -> tuple[_Unknown, ...]:
+def make_unknowns(resolved, root, seg_states, datas, links=None) -> tuple[_Unknown, ...]:
     """Stage: the unknowns of a fit, with their transforms and start values.
 
     **Arguments:**
@@ -291,10 +342,12 @@ def make_unknowns(resolved, root, seg_states, datas) -> tuple[_Unknown, ...]:
     - `seg_states`: per record, the (segments - 1, n) multiple-shooting start states.
     - `datas`: per record, the `_RecordData` (its `state_scale` scales the segment
       unknowns).
+    - `links`: the ties of the free system parameters (from [`resolve_ties`][]).
 
     **Returns:** the `_Unknown`s: first the named (physical) parameters in the order of
     `resolved`, then the segment states of every record (kind `"segment"`).
     """
+    links = links or {}
     unknowns: list[_Unknown] = []
     for spec, kind, k, ref, disp in resolved:
         if kind == "system":
@@ -302,14 +355,18 @@ def make_unknowns(resolved, root, seg_states, datas) -> tuple[_Unknown, ...]:
             index, positive = ref.index, ref.positive
         elif kind == "measurement":
             where, index, positive = ref.where, ref.index, ref.positive
+        elif kind == "attitude":
+            where = lambda r, k=k: r.attitudes[k]  # noqa: E731
+            index, positive = (ref,), False
         else:
             where = lambda r, k=k: r.y0s[k]  # noqa: E731
             index, positive = (ref,), False
         leaf = np.asarray(where(root))
         start = float(leaf[index]) if index else float(leaf.reshape(-1)[0])
         tr, lo, hi, scale = _choose_transform(spec, positive, start)
-        if kind == "y0" and spec.scale is None and tr == "identity":
+        if kind in ("y0", "attitude") and spec.scale is None and tr == "identity":
             scale = max(abs(start), 1.0)
+        tied = links.get(disp, ()) if kind == "system" else ()
         unknowns.append(
             _Unknown(
                 name=disp,
@@ -324,6 +381,11 @@ def make_unknowns(resolved, root, seg_states, datas) -> tuple[_Unknown, ...]:
                 scale=scale,
                 prior_mean=spec.prior_mean,
                 prior_sigma=spec.prior_sigma,
+                tied=tuple((nm, c) for nm, c, _ in tied),
+                tied_refs=tuple(
+                    (lambda r, ref=ref: ref.where(r.system), ref.index)
+                    for _, _, ref in tied
+                ),
             )
         )
     for k, ss in enumerate(seg_states):
@@ -353,3 +415,102 @@ def _segment_unknowns(k: int, ss: np.ndarray, state_scale) -> list[_Unknown]:
                 )
             )
     return out
+
+
+def resolve_ties(
+    system: AbstractSystem,
+    resolved,
+    ties: bool | Mapping[str, Mapping[str, float] | None] | None = None,
+) -> tuple[dict, list[str]]:
+    """Stage: the ties of the free system parameters.
+
+    A tie makes one named parameter a linear map onto several leaves: freeing its
+    driving name sets every tied parameter to `coefficient * value` (the system's
+    presets, e.g. the axisymmetric apparent mass `lambda_22 -> lambda_22, lambda_33`,
+    see `AbstractSystem.parameter_ties`).
+
+    **Arguments:**
+
+    - `system`: the system; `resolved`: the output of [`resolve_parameters`][].
+    - `ties`: `None`/`True`: the system's preset ties; `False`: none; a mapping
+      `name -> {tied name: coefficient}` adds or replaces ties (the driving name's own
+      coefficient is 1 and may be left out), `name -> None` removes a preset tie.
+
+    **Returns:** `(links, warnings)`: per free system parameter (display name) the
+    `(name, coefficient, ParamRef)` of every other parameter it sets, and one message
+    per preset tie the free list or `ties` breaks (freeing a tied parameter separately
+    unties it on purpose, with a warning saying which symmetry is lost).
+    Raises `ValueError` for a tie naming an unknown parameter or removing none.
+    """
+    refs = system.parameter_refs()
+    preset = {d: dict(t) for d, t in system.parameter_ties().items()}
+    table = _tie_table(preset, refs, ties)
+    free = {disp for _, kind, _, _, disp in resolved if kind == "system"}
+    links: dict[str, list] = {}
+    warns: list[str] = []
+    for d in sorted(free):
+        if d in preset and d not in table:
+            how = "ties=False" if ties is False else f"ties[{d!r}]=None"
+            warns.append(f"{how}: {_tie_text(d, preset[d])} is not kept")
+        for t, c in table.get(d, {}).items():
+            if t == d:
+                continue
+            if t in free:
+                warns.append(
+                    f"{t!r} is free separately: this unties {_tie_text(d, table[d])}, "
+                    f"so the fitted system no longer has that preset symmetry"
+                )
+                continue
+            links.setdefault(d, []).append((t, float(c), refs[t]))
+    for d, t in table.items():
+        for name in set(t) & free - {d}:
+            if d not in free:
+                warns.append(
+                    f"{name!r} is free while {d!r} stays fixed: this breaks "
+                    f"{_tie_text(d, t)}"
+                )
+    return {d: tuple(v) for d, v in links.items()}, warns
+
+
+def _tie_table(preset: dict, refs: Mapping, ties) -> dict:
+    """The ties in force: the system's presets updated by `ties` (checked)."""
+    if ties is None or ties is True:
+        return preset
+    if ties is False:
+        return {}
+    table = dict(preset)
+    for d, t in dict(ties).items():
+        if d not in refs:
+            raise ValueError(
+                f"unknown tie {d!r}: not a parameter of the system; parameters: "
+                f"{sorted(refs)[:40]}"
+            )
+        if t is None:
+            if d not in preset:
+                raise ValueError(
+                    f"tie {d!r}: the system has no preset tie to remove; preset ties: "
+                    f"{sorted(preset)}"
+                )
+            del table[d]
+            continue
+        bad = [n for n in t if n not in refs]
+        if bad:
+            raise ValueError(
+                f"tie {d!r}: unknown tied parameter(s) {bad}; parameters: "
+                f"{sorted(refs)[:40]}"
+            )
+        if float(t.get(d, 1.0)) != 1.0:
+            raise ValueError(f"tie {d!r}: the driving parameter's own coefficient is 1")
+        nonfinite = {n: c for n, c in t.items() if not math.isfinite(float(c))}
+        if nonfinite:
+            raise ValueError(f"tie {d!r}: coefficients must be finite, got {nonfinite}")
+        table[d] = {d: 1.0, **{n: float(c) for n, c in t.items()}}
+    return table
+
+
+def _tie_text(d: str, t: Mapping[str, float]) -> str:
+    """`"lambda_26 -> lambda_26, -lambda_35"`."""
+    parts = []
+    for n, c in t.items():
+        parts.append(n if c == 1.0 else f"-{n}" if c == -1.0 else f"{c:g}*{n}")
+    return f"{d} -> {', '.join(parts)}"

@@ -21,6 +21,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ..analysis._simulate import simulate
+from ..physics._frames import quat_from_rotation_vector, quat_multiply
 from ..systems._base import AbstractSystem
 from ._parameters import _Unknown
 from ._records import _ChannelData, _RecordData, _whiten
@@ -34,6 +35,19 @@ class _Root(eqx.Module):
     measurements: tuple[dict, ...]
     y0s: tuple[Array, ...]
     seg_states: tuple[Array, ...]  # per record (segments - 1, n)
+    # per record: (3,) rotation (rad, body axes) of the initial attitude from the
+    # quaternion in y0, or None when the record's initial attitude is not free
+    attitudes: tuple[Array | None, ...] = ()
+
+    def initial_state(self, k: int) -> Array:
+        """The initial state of record `k` with its attitude rotation applied."""
+        y0 = self.y0s[k]
+        att = self.attitudes[k] if self.attitudes else None
+        if att is None:
+            return y0
+        qs = self.system.attitude_slice()
+        q = quat_multiply(y0[qs], quat_from_rotation_vector(att))
+        return y0.at[qs].set(q)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +68,12 @@ def _set_unknowns(root: _Root, unknowns: Sequence[_Unknown], values) -> _Root:
         v = values[i].astype(leaf.dtype)
         new = leaf.at[u.index].set(v) if u.index else jnp.broadcast_to(v, leaf.shape)
         root = eqx.tree_at(u.where, root, new)
+        # Ties: the other leaves the parameter sets (a linear map of its value).
+        for (where, index), (_, c) in zip(u.tied_refs, u.tied, strict=True):
+            leaf = jnp.asarray(where(root))
+            vc = (c * values[i]).astype(leaf.dtype)
+            new = leaf.at[index].set(vc) if index else jnp.broadcast_to(vc, leaf.shape)
+            root = eqx.tree_at(where, root, new)
     return root
 
 
@@ -61,7 +81,7 @@ def _simulate_record(root: _Root, k: int, data: _RecordData, cfg: _SimConfig):
     """Simulate record `k` over its segments (one vmapped batch); returns
     (flattened states (K*L, n), segment end states (K, n), success flags (K,))."""
     system = root.system
-    y0 = root.y0s[k]
+    y0 = root.initial_state(k)
     starts = jnp.concatenate([y0[None, :], root.seg_states[k]], axis=0)
 
     def one(s0, ta, tb, ts):
@@ -82,7 +102,23 @@ def _simulate_record(root: _Root, k: int, data: _RecordData, cfg: _SimConfig):
         )
         return sol.ys, sol.y_end, sol.success
 
-    ys, yend, ok = jax.vmap(one)(starts, data.tb[:-1], data.tb[1:], data.tsave)
+    def run(starts):
+        return jax.vmap(one)(starts, data.tb[:-1], data.tb[1:], data.tsave)
+
+    admissible = system.admissible()
+    if admissible is None:
+        ys, yend, ok = run(starts)
+    else:
+        # Never simulate an inadmissible system (a non-positive mass matrix, a negative
+        # apparent-mass diagonal): its residuals are NaN instead, which the
+        # Levenberg-Marquardt trust region rejects like any failed trial step.
+        def refuse(starts):
+            K, n = starts.shape
+            nan = jnp.array(jnp.nan, starts.dtype)
+            ys = jnp.full((K, data.tsave.shape[1], n), nan)
+            return ys, jnp.full((K, n), nan), jnp.zeros((K,), bool)
+
+        ys, yend, ok = jax.lax.cond(admissible, run, refuse, starts)
     return ys.reshape(-1, ys.shape[-1]), yend, ok
 
 
@@ -276,11 +312,11 @@ def make_problem(root: _Root, datas, unknowns, cfg: _SimConfig) -> tuple:
     return problem, theta0
 
 
-def make_root(system, measurements, y0s, seg_states) -> _Root:
+def make_root(system, measurements, y0s, seg_states, attitudes=None) -> _Root:
     """Stage: the `_Root` of a fit with canonical leaves.
 
-    **Arguments:** the system, per record the measurement models, initial state and
-    segment start states.
+    **Arguments:** the system, per record the measurement models, initial state,
+    segment start states and (optional) whether its initial attitude is free.
 
     **Returns:** the `_Root`, every array leaf a numpy-backed `jax.Array` (no weak
     types): two fits of the same structure then trace identically and share every
@@ -291,6 +327,9 @@ def make_root(system, measurements, y0s, seg_states) -> _Root:
         measurements=tuple(measurements),
         y0s=tuple(y0s),
         seg_states=tuple(seg_states),
+        attitudes=tuple(
+            jnp.zeros(3) if free else None for free in (attitudes or [False] * len(y0s))
+        ),
     )
     return jax.tree_util.tree_map(
         lambda x: jnp.asarray(np.asarray(x)) if eqx.is_array(x) else x, root

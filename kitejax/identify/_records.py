@@ -374,3 +374,49 @@ def _segment_starts(system, r: FitRecord, k: int, d: _RecordData, y0, cfg):
         )
     scale = np.std(ys, axis=0) + 1e-3 * (np.max(np.abs(ys), axis=0) + 1.0)
     return jnp.asarray(ys[1:-1]), scale
+
+
+# Kinds checked against the initial state, with the smallest offset worth a warning.
+_START_CHECKS = {
+    "position_ned": ("position", 1.0, "m"),
+    "velocity_ned": ("velocity", 0.5, "m/s"),
+}
+
+
+def initial_state_warnings(system: AbstractSystem, rs: _RecordSet) -> list[str]:
+    """Stage: compare every record's initial state with its log's first GNSS samples.
+
+    The position and velocity the measurement models predict from `y0` at the start
+    are compared with the first valid sample within 1 s of it.
+
+    **Arguments:** the system (at the start values) and the `_RecordSet`.
+
+    **Returns:** one message per record and quantity where the two differ by more
+    than 3 noise standard deviations (and at least 1 m or 0.5 m/s).
+    """
+    out = []
+    for k, (r, names) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
+        for nm in names:
+            ch = r.log[nm]
+            if ch.kind not in _START_CHECKS:
+                continue
+            what, floor, unit = _START_CHECKS[ch.kind]
+            tm = np.asarray(ch.model_times)
+            t0 = float(tm[0]) if r.t0 is None else float(r.t0)
+            ok = np.flatnonzero(ch.valid.all(axis=1) & (tm >= t0) & (tm <= t0 + 1.0))
+            if ok.size == 0:
+                continue
+            i = int(ok[0])
+            meas = rs.measurements[k][nm]
+            m = np.asarray(meas(system, tm[i], rs.y0s[k], r.controls))
+            off = float(np.linalg.norm(np.asarray(ch.values[i]) - m))
+            sig = 0.0 if ch.sigma is None else float(np.linalg.norm(ch.sigma))
+            if ch.markov_sigma is not None:
+                sig = math.hypot(sig, float(np.linalg.norm(ch.markov_sigma)))
+            if off > max(3.0 * sig, floor):
+                out.append(
+                    f"record {k}: the initial {what} is {off:.3g} {unit} from the "
+                    f"log's first {nm!r} sample (t = {tm[i]:.6g} s; noise {sig:.3g} "
+                    f"{unit}): check y0 (or free it, free_initial=True)"
+                )
+    return out

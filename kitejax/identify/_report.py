@@ -77,6 +77,7 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
                 std_coloured=_f(u.std_coloured[i]),
                 ci95=[_f(u.ci95[i, 0]), _f(u.ci95[i, 1])],
             )
+        d.update(_extras(result, i))
         params.append(d)
     channels = []
     for k, rec in enumerate(result.records):
@@ -115,6 +116,7 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
             for k, r in enumerate(result.records)
         ],
         parameters=params,
+        warnings=list(result.warnings),
         channels=channels,
         convergence_log=[{k: _jsonable(v) for k, v in h.items()} for h in result.history],
     )
@@ -139,6 +141,22 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
     return out
 
 
+def _extras(result, i: int) -> dict:
+    """fit.json extras of parameter `i`: its tie, a bound it sits on, and the
+    initial-attitude angles in degrees."""
+    out = {}
+    name = result.names[i]
+    if name in result.ties:
+        out["tie"] = result.ties[name]
+    if result.on_bound and result.on_bound[i] is not None:
+        out["on_bound"] = result.on_bound[i]
+    if result.kinds[i] == "attitude":
+        out["value_deg"] = _f(math.degrees(result.values[i]))
+        if result.uncertainty is not None:
+            out["std_deg"] = _f(math.degrees(result.uncertainty.std[i]))
+    return out
+
+
 def _jsonable(v):
     if isinstance(v, (bool, np.bool_)):
         return bool(v)
@@ -153,23 +171,37 @@ def format_table(result) -> str:
     """The parameter table printed by `kitejax fit`."""
     u = result.uncertainty
     m = result.n_physical
-    w = max(10, max(len(n) for n in result.names[:m]))
+    w = max(
+        10,
+        max(
+            len(n) + 4 * (k == "attitude")
+            for n, k in zip(result.names[:m], result.kinds, strict=False)
+        ),
+    )
     head = (
         f"{'parameter':<{w}}  {'estimate':>13}  {'std err':>11}  {'std (col.)':>11}  "
         f"{'95% interval':>27}  {'start':>11}"
     )
     lines = [head, "-" * len(head)]
     for i in range(m):
-        v = result.values[i]
+        # initial-attitude angles in degrees (small-angle interpretable)
+        f = 180.0 / math.pi if result.kinds[i] == "attitude" else 1.0
+        name = result.names[i] + (" deg" if f != 1.0 else "")
+        v, start = f * result.values[i], f * result.start[i]
+        mark = ""
+        if result.on_bound and result.on_bound[i] is not None:
+            mark = f"  (on {result.on_bound[i]} bound)"
         if u is not None:
-            s, sc = u.std[i], u.std_coloured[i]
-            lo, hi = u.ci95[i]
+            s, sc = f * u.std[i], f * u.std_coloured[i]
+            lo, hi = f * u.ci95[i]
             lines.append(
-                f"{result.names[i]:<{w}}  {v:>13.6g}  {s:>11.3g}  {sc:>11.3g}  "
-                f"[{lo:>11.5g}, {hi:>11.5g}]  {result.start[i]:>11.5g}"
+                f"{name:<{w}}  {v:>13.6g}  {s:>11.3g}  {sc:>11.3g}  "
+                f"[{lo:>11.5g}, {hi:>11.5g}]  {start:>11.5g}{mark}"
             )
         else:
-            lines.append(f"{result.names[i]:<{w}}  {v:>13.6g}  {result.start[i]:>11.5g}")
+            lines.append(f"{name:<{w}}  {v:>13.6g}  {start:>11.5g}{mark}")
+    for t in result.ties.values():
+        lines.append(f"tie: {t}")
     lines.append("")
     lines.append(
         f"status: {result.status} ({result.message}); {result.n_iterations} iterations, "
@@ -179,6 +211,8 @@ def format_table(result) -> str:
         lines.append(f"condition number (column-scaled): {u.condition_number:.3g}")
         for wmsg in u.warnings:
             lines.append(f"warning: {wmsg}")
+    for wmsg in result.warnings:
+        lines.append(f"warning: {wmsg}")
     return "\n".join(lines)
 
 

@@ -38,6 +38,7 @@ from ._frames import euler321_from_quat as euler321_from_quat
 from ._frames import euler321_to_dcm as euler321_to_dcm
 from ._frames import quat_conjugate as quat_conjugate
 from ._frames import quat_from_euler321 as quat_from_euler321
+from ._frames import quat_from_rotation_vector as quat_from_rotation_vector
 from ._frames import quat_from_seed_angles as quat_from_seed_angles
 from ._frames import quat_kinematics as quat_kinematics
 from ._frames import quat_multiply as quat_multiply

@@ -276,19 +276,28 @@ class ApparentMass(eqx.Module):
     - [`ApparentMass.two_plane`][]: additionally x-z symmetry:
       `lambda_12 = lambda_16 = lambda_34 = lambda_45 = 0`;
     - [`ApparentMass.axisymmetric`][]: about the x axis: `lambda_22 = lambda_33`,
-      `lambda_55 = lambda_66`, `lambda_26 = -lambda_35` (the ties hold for the preset
-      values; a fit that frees entries individually may break them by design).
+      `lambda_55 = lambda_66`, `lambda_26 = -lambda_35`; these relations are the
+      preset's [`ApparentMass.ties`][], which a fit keeps (freeing `lambda_22` moves
+      `lambda_33` too) unless told otherwise.
 
     **Arguments:**
 
     - `upper`: the 21 upper-triangle entries in row-major order (`LAMBDA_NAMES`), in
       kg, kg m and kg m^2.
+    - `preset`: the symmetry the entries were made with (`"general"`, `"one-plane"`,
+      `"two-plane"`, `"axisymmetric"`, `"none"`; static), which fixes the ties.
     """
 
     upper: Float[Array, " 21"]
+    preset: str = eqx.field(static=True)
     names: ClassVar[tuple[str, ...]] = LAMBDA_NAMES
 
-    def __init__(self, upper):
+    def __init__(self, upper, preset: str = "general"):
+        if preset not in _PRESET_TIES:
+            raise ValueError(
+                f"ApparentMass: unknown preset {preset!r}; known: {sorted(_PRESET_TIES)}"
+            )
+        self.preset = preset
         upper = jnp.asarray(upper, dtype=float)
         if upper.shape != (21,):
             raise ValueError(
@@ -322,19 +331,19 @@ class ApparentMass(eqx.Module):
 
     @classmethod
     def zeros(cls) -> ApparentMass:
-        return cls(np.zeros(21))
+        return cls(np.zeros(21), preset="none")
 
     @classmethod
     def one_plane(cls, **entries: float) -> ApparentMass:
         """Glide-plane symmetry: only the seed's twelve entries may be given."""
         _check_allowed(entries, _ONE_PLANE, "one-plane")
-        return cls.from_entries(**entries)
+        return cls.from_entries(**entries)._with_preset("one-plane")
 
     @classmethod
     def two_plane(cls, **entries: float) -> ApparentMass:
         """Two planes of symmetry (x-y and x-z): eight entries."""
         _check_allowed(entries, _TWO_PLANE, "two-plane")
-        return cls.from_entries(**entries)
+        return cls.from_entries(**entries)._with_preset("two-plane")
 
     @classmethod
     def axisymmetric(
@@ -357,7 +366,20 @@ class ApparentMass(eqx.Module):
             lambda_44=lambda_44,
             lambda_55=lambda_55,
             lambda_66=lambda_55,
-        )
+        )._with_preset("axisymmetric")
+
+    def _with_preset(self, preset: str) -> ApparentMass:
+        return ApparentMass(self.upper, preset=preset)
+
+    def ties(self) -> dict[str, dict[str, float]]:
+        """The preset's relations between entries as ties: each driving entry maps to
+        every entry it sets, with its coefficient (itself with 1). A fit that frees a
+        driving entry moves all of them, so the matrix keeps its symmetry.
+
+        Axisymmetric: `lambda_22 -> lambda_22, lambda_33`, `lambda_55 -> lambda_55,
+        lambda_66`, `lambda_26 -> lambda_26, -lambda_35`. The other presets only set
+        entries to zero and tie nothing."""
+        return {k: dict(v) for k, v in _PRESET_TIES[self.preset].items()}
 
     def matrix(self) -> Float[Array, "6 6"]:
         """The symmetric 6x6 matrix."""
@@ -372,9 +394,25 @@ class ApparentMass(eqx.Module):
 
     def parameter_refs(self, get) -> dict[str, ParamRef]:
         """Named parameters `lambda_ij` (`get(system) -> self`)."""
+        # Diagonal entries are non-negative (kinetic energy of the fluid): fits keep
+        # them so by a log transform.
         return {
-            n: ParamRef(lambda s: get(s).upper, (k,)) for k, n in enumerate(LAMBDA_NAMES)
+            n: ParamRef(lambda s: get(s).upper, (k,), positive=n[7] == n[8])
+            for k, n in enumerate(LAMBDA_NAMES)
         }
+
+
+_PRESET_TIES: dict[str, dict[str, dict[str, float]]] = {
+    "general": {},
+    "one-plane": {},
+    "two-plane": {},
+    "none": {},
+    "axisymmetric": {
+        "lambda_22": {"lambda_22": 1.0, "lambda_33": 1.0},
+        "lambda_55": {"lambda_55": 1.0, "lambda_66": 1.0},
+        "lambda_26": {"lambda_26": 1.0, "lambda_35": -1.0},
+    },
+}
 
 
 def _lambda_index(name: str) -> int:

@@ -37,6 +37,7 @@ __all__ = [
     "euler321_to_dcm",
     "quat_conjugate",
     "quat_from_euler321",
+    "quat_from_rotation_vector",
     "quat_from_seed_angles",
     "quat_kinematics",
     "quat_multiply",
@@ -97,6 +98,28 @@ def quat_multiply(p: Float[ArrayLike, "4"], q: Float[ArrayLike, "4"]) -> Quat:
     w = pw * qw - jnp.dot(pv, qv)
     v = pw * qv + qw * pv + jnp.cross(pv, qv)
     return jnp.concatenate([w[None], v])
+
+
+def quat_from_rotation_vector(phi: Float[ArrayLike, "3"]) -> Quat:
+    """Unit quaternion of the rotation by the angle `|phi|` about the axis `phi/|phi|`
+    (the exponential map `[cos(|phi|/2), sin(|phi|/2) phi/|phi|]`).
+
+    Smooth at `phi = 0` (derivatives included): below `|phi| = 1e-4` the series to
+    fourth order is used, whose truncation error (< 1e-20) is below rounding.
+
+    **Arguments:**
+
+    - `phi`: rotation vector (rad).
+
+    **Returns:** the quaternion `[w, x, y, z]`.
+    """
+    phi = jnp.asarray(phi)
+    t2 = jnp.dot(phi, phi)
+    small = t2 < 1e-8
+    t = jnp.sqrt(jnp.where(small, 1.0, t2))  # the double-where: no NaN tangent at 0
+    w = jnp.where(small, 1.0 - t2 / 8.0 + t2**2 / 384.0, jnp.cos(0.5 * t))
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2**2 / 3840.0, jnp.sin(0.5 * t) / t)
+    return jnp.concatenate([w[None], s * phi])
 
 
 def quat_conjugate(q: Float[ArrayLike, "4"]) -> Quat:

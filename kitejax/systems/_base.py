@@ -89,3 +89,23 @@ class AbstractSystem(eqx.Module):
 
     def positive_parameters(self) -> frozenset[str]:
         return frozenset(n for n, r in self.parameter_refs().items() if r.positive)
+
+    # -- optional hooks for identification (defaults: none of these apply) --
+
+    def parameter_ties(self) -> dict[str, dict[str, float]]:
+        """Preset relations between named parameters: driving name -> {name: coefficient}
+        of every parameter it sets (itself with 1). A fit that frees the driving name
+        sets all of them (a linear map onto the leaves). Default: none."""
+        return {}
+
+    def admissible(self) -> Array | None:
+        """Whether the parameters describe a physical system (a scalar bool array,
+        traceable), or None when every parameter value is admissible. A fit never
+        simulates an inadmissible system. Default: None."""
+        return None
+
+    def attitude_slice(self) -> slice | None:
+        """Where the attitude quaternion `[q0, q1, q2, q3]` (body to NED, scalar first)
+        sits in the state vector, or None. Fits free the initial attitude as a
+        rotation from it (`"y0.attitude[i]"`). Default: None."""
+        return None

@@ -19,6 +19,7 @@ aerodynamic wrench at the centre of pressure evaluated with the air-relative vel
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -176,6 +177,25 @@ class CanopyPayload(AbstractSystem):
 
     def state_names(self) -> tuple[str, ...]:
         return STATE_NAMES
+
+    def parameter_ties(self) -> dict[str, dict[str, float]]:
+        """The apparent-mass preset's ties ([`ApparentMass.ties`][])."""
+        return self.apparent_mass.ties()
+
+    def admissible(self) -> Array:
+        """Positive mass and principal moments of inertia about the centre of mass,
+        non-negative apparent-mass diagonals and a positive definite total mass
+        matrix `M_RB + Lambda` (traceable)."""
+        # A test, not a value: no tangents through the eigenvalues (whose derivative
+        # is undefined at repeated ones).
+        sg = jax.lax.stop_gradient
+        lam_diag = jnp.diagonal(sg(self.apparent_mass.matrix()))
+        ok = (sg(self.body.mass) > 0) & jnp.all(lam_diag >= 0)
+        ok = ok & (jnp.linalg.eigvalsh(sg(self.body.J_cm))[0] > 0)
+        return ok & (jnp.linalg.eigvalsh(sg(self.mass_matrix()))[0] > 0)
+
+    def attitude_slice(self) -> slice:
+        return slice(3, 7)
 
     def mass_matrix(self) -> Float[Array, "6 6"]:
         """The total generalised mass matrix `M_RB + Lambda` about the koush."""
