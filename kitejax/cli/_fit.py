@@ -205,8 +205,11 @@ def fit_command(args: argparse.Namespace) -> int:
     n = len(system.state_names())
     table = read_fit_table(doc, n)
 
+    free_initial = bool(getattr(args, "free_initial", False))
     free = args.free if args.free else table.get("free")
-    if not free:
+    if not free and free_initial:
+        free = []
+    elif not free:
         names = list(system.parameter_refs())
         raise ValueError(
             f"no free parameters: give --free NAMES... or a [fit] table with "
@@ -276,6 +279,7 @@ def fit_command(args: argparse.Namespace) -> int:
         outer_iterations=table.get("outer_iterations", 4),
         start=getattr(args, "start", None) or table.get("start", "given"),
         horizons=getattr(args, "horizons", None) or table.get("horizons"),
+        free_initial=free_initial,
         progress=None if quiet else True,
     )
     out = args.out

@@ -81,6 +81,13 @@ def _build_parser() -> argparse.ArgumentParser:
         help="growing-horizon continuation: fit the record up to these times (s) "
         "first (unstable systems, poor starts)",
     )
+    # issue 10 (fit helper): the whole initial state free
+    fi.add_argument(
+        "--free-initial",
+        action="store_true",
+        help="also free the whole initial state (position, velocity, rates and the "
+        "attitude as y0.attitude[0..2], a rotation from the start attitude)",
+    )
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
 

@@ -313,9 +313,8 @@ def fit(
         system = _equation_error_system(system, rs, free, say)
     resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
     links, notes = resolve_ties(system, resolved, ties)
-    notes += initial_state_warnings(system, rs)
+    notes += initial_state_warnings(system, rs, free=free_initial)
     for msg in notes:
-        say(f"warning: {msg}")
         warnings.warn(msg, FitWarning, stacklevel=2)
     setup = _set_up(system, rs, resolved, links, cfg, opts)
     progress_ = _start_noise(setup, opts, say)

@@ -383,13 +383,16 @@ _START_CHECKS = {
 }
 
 
-def initial_state_warnings(system: AbstractSystem, rs: _RecordSet) -> list[str]:
+def initial_state_warnings(
+    system: AbstractSystem, rs: _RecordSet, free: bool = False
+) -> list[str]:
     """Stage: compare every record's initial state with its log's first GNSS samples.
 
     The position and velocity the measurement models predict from `y0` at the start
     are compared with the first valid sample within 1 s of it.
 
-    **Arguments:** the system (at the start values) and the `_RecordSet`.
+    **Arguments:** the system (at the start values), the `_RecordSet`, and whether the
+    fit frees the initial state anyway.
 
     **Returns:** one message per record and quantity where the two differ by more
     than 3 noise standard deviations (and at least 1 m or 0.5 m/s).
@@ -417,6 +420,7 @@ def initial_state_warnings(system: AbstractSystem, rs: _RecordSet) -> list[str]:
                 out.append(
                     f"record {k}: the initial {what} is {off:.3g} {unit} from the "
                     f"log's first {nm!r} sample (t = {tm[i]:.6g} s; noise {sig:.3g} "
-                    f"{unit}): check y0 (or free it, free_initial=True)"
+                    f"{unit}): "
+                    + ("the fit frees it" if free else "check y0 or free_initial=True")
                 )
     return out
