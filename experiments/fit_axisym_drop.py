@@ -25,6 +25,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import equinox as eqx  # noqa: E402
 import numpy as np  # noqa: E402
 
 import kitejax as kj  # noqa: E402
@@ -85,6 +86,18 @@ def truth_values(truth: dict, names) -> dict:
     return out
 
 
+def _cost_at(res, values) -> float:
+    """The fit's cost (final weights) at the given physical values: below `res.cost`
+    would mean the fit stopped in a local minimum."""
+    problem = res.extra["problem"]  # the fit's residual function theta -> r
+    theta = np.array(
+        [u.to_theta(v) for u, v in zip(problem.unknowns, values, strict=True)]
+    )
+    residual = eqx.filter_jit(lambda p, th, w: p(th, w))
+    r = np.asarray(residual(problem, jax.numpy.asarray(theta), res.extra["weights"]))
+    return 0.5 * float(r @ r)
+
+
 def run(out: pathlib.Path) -> dict:
     truth = json.loads((DATA / "truth.json").read_text())
     system, y0 = poor_start(truth)
@@ -102,6 +115,7 @@ def run(out: pathlib.Path) -> dict:
         z = (float(res.values[i]) - tv[n]) / se
         rows.append(dict(name=n, estimate=float(res.values[i]), truth=tv[n], std=se, z=z))
     worst = max(rows, key=lambda r: abs(r["z"]))
+    cost_truth = _cost_at(res, [tv[n] for n in res.names[: res.n_physical]])
     summary = dict(
         status=res.status,
         iterations=res.n_iterations,
@@ -110,6 +124,8 @@ def run(out: pathlib.Path) -> dict:
         worst_z=worst["z"],
         worst_parameter=worst["name"],
         all_within_3_std=all(abs(r["z"]) <= 3 for r in rows),
+        cost=res.cost,
+        cost_at_truth=cost_truth,
         ties=res.ties,
         warnings=res.warnings,
         parameters=rows,
@@ -131,6 +147,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     s = run(out)
+    print(f"cost {s['cost']:.6g}, at the truth {s['cost_at_truth']:.6g}")
     print(
         f"worst z {s['worst_z']:+.2f} ({s['worst_parameter']}); {s['iterations']} "
         f"iterations, {s['model_evaluations']} evaluations, {s['wall_time_s']:.0f} s"

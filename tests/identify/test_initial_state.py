@@ -92,12 +92,14 @@ def test_start_from_the_first_gnss_samples_and_a_warning_when_far_from_them():
 @pytest.fixture(scope="module")
 def attitude_fit():
     """The first 8 s of the axisymmetric drop, the start attitude 10 deg off about
-    body y and z, only the initial attitude free."""
+    body y and z; free: the initial attitude and the IMU biases (an accelerometer bias
+    along the axis would otherwise pass for a swing angle)."""
     log = load_log(DROP).restrict(0.0, 8.0)
     offset = np.radians(10.0) * np.array([0.0, 0.6, 0.8])
     y0 = TRUTH_Y0.copy()
     y0[3:7] = np.asarray(quat_multiply(y0[3:7], quat_from_rotation_vector(offset)))
     free = ["y0.attitude[0]", "y0.attitude[1]", "y0.attitude[2]"]
+    free += [f"{s}.bias[{i}]" for s in ("gyro", "accel") for i in range(3)]
     # the body velocity is the true one, so the start's NED velocity is off too
     with pytest.warns(FitWarning, match="the initial velocity is 1.0"):
         res = fit(SYSTEM, FitRecord(log, y0), free)
@@ -110,22 +112,32 @@ def test_attitude_parameter_gradient_and_recovery_of_a_10_degree_offset(attitude
     from kitejax.identify._solver import _jacobian_jit, _residual_jit
 
     res, offset = attitude_fit
-    assert res.converged, res.message
-    z = (res.values + offset) / res.uncertainty.std_coloured
-    assert np.all(np.abs(z) < 3), z
+    # Jacobian columns of the attitude against central differences at the start
+    # (rotation 0: the exponential map's special point).
     lsq, w = _LSQFn(res.extra["problem"]), res.extra["weights"]
-    theta = jnp.asarray(res.extra["theta"]) + 0.02
+    theta = jnp.zeros(len(res.names))
     J = np.asarray(_jacobian_jit(lsq, theta, w))
-    h = 1e-5
+    h = 1e-6
     for i in range(3):
-        e = h * np.eye(3)[i]
+        e = h * np.eye(theta.shape[0])[i]
         fd = (
             np.asarray(_residual_jit(lsq, theta + e, w))
             - np.asarray(_residual_jit(lsq, theta - e, w))
         ) / (2 * h)
-        scale = np.max(np.abs(J[:, i]))
-        np.testing.assert_allclose(J[:, i], fd, atol=1e-4 * scale)
+        np.testing.assert_allclose(J[:, i], fd, atol=1e-4 * np.max(np.abs(fd)))
+    assert res.converged, res.message
+    err_deg = np.degrees(res.values[:3] + offset)
+    assert np.all(np.abs(err_deg) < 0.75), err_deg
     table = format_table(res)
     assert "y0.attitude[1] deg" in table
     p = fit_summary(res)["parameters"][1]
     assert p["value_deg"] == pytest.approx(np.degrees(res.values[1]))
+
+
+def test_cli_free_initial_flag():
+    from kitejax.cli._main import _build_parser
+
+    args = _build_parser().parse_args(
+        ["fit", str(DROP), "--system", "s.toml", "--free-initial"]
+    )
+    assert args.free_initial is True and args.free is None
