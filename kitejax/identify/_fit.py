@@ -51,6 +51,7 @@ from ._equation_error import equation_error_start
 from ._parameters import (
     ParameterSpec,
     _tie_text,
+    bound_flags,
     initial_state_names,
     make_unknowns,
     resolve_parameters,
@@ -74,6 +75,7 @@ from ._records import (
     initial_state_warnings,
     prepare_records,
     record_grids,
+    unpad,
 )
 from ._solver import (
     _N_MODEL_EVALUATIONS,
@@ -332,7 +334,10 @@ def fit(
         from ._uncertainty import analyse
 
         result.uncertainty = analyse(result)
-    result.warnings = notes + _bound_warnings(result)
+    u_std = result.uncertainty.std if result.uncertainty is not None else None
+    physical = result.extra["problem"].unknowns[: result.n_physical]
+    result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
+    result.warnings = notes + bound_notes
     result.wall_time = time.perf_counter() - t_start
     if opts.throw and result.status != "converged":
         raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
@@ -759,7 +764,10 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
     J_phys = J_theta / np.where(dp_diag != 0, dp_diag, 1.0)[None, :]
     root_fin = problem.root_at(theta)
     preds = _evaluate_jit(lsq, theta, w)[0]
-    residuals, predictions, layout, keep = _unpad(setup, preds, r_fin.shape[0])
+    n = problem.root.y0s[0].shape[0]
+    residuals, predictions, layout, keep = unpad(
+        setup.rs, setup.datas, n, preds, r_fin.shape[0]
+    )
     J_phys, r_fin = J_phys[keep], r_fin[keep]
     rs, unknowns = setup.rs, problem.unknowns
     result = FitResult(
@@ -805,40 +813,6 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
     return result
 
 
-def _unpad(setup: _Setup, preds, n_rows: int):
-    """Per record, per channel the raw residuals (NaN at gaps) and predictions without
-    the padding rows, the residual layout `(record, channel, offset, N, d)` and the
-    rows of the (padded) weighted residual vector to keep."""
-    residuals, predictions, layout, keep = [], [], [], []
-    off = poff = 0
-    rs, n = setup.rs, setup.problem.root.y0s[0].shape[0]
-    for k, (r, nm) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
-        rk, pk = {}, {}
-        for j, c in enumerate(nm):
-            ch = r.log[c]
-            N, d = ch.values.shape
-            p, raw = (np.asarray(a)[:N] for a in preds[k][0][j])
-            pk[c] = p
-            rk[c] = np.where(ch.valid, raw, np.nan)
-            layout.append((k, c, off, N, d))
-            off += N * d
-            # The padding rows (zero weight, after the channel's samples) are dropped.
-            keep.append(poff + np.arange(N * d))
-            poff += setup.datas[k].channels[j].mask.shape[0] * d
-        K = int(r.segments)
-        if K > 1:
-            layout.append((k, "#continuity", off, K - 1, n))
-            off += (K - 1) * n
-            keep.append(poff + np.arange((K - 1) * n))
-            poff += (K - 1) * n
-        residuals.append(rk)
-        predictions.append(pk)
-    if poff < n_rows:
-        layout.append((-1, "#prior", off, n_rows - poff, 1))
-        keep.append(np.arange(poff, n_rows))
-    return residuals, predictions, layout, np.concatenate(keep)
-
-
 def _free_list(system, free, free_initial: bool) -> list:
     """The free list, with the whole initial state added for `free_initial`."""
     free = list(free)
@@ -846,29 +820,3 @@ def _free_list(system, free, free_initial: bool) -> list:
         return free
     given = {f if isinstance(f, str) else f.name for f in free}
     return free + [n for n in initial_state_names(system) if n not in given]
-
-
-def _bound_warnings(result: FitResult) -> list[str]:
-    """Flag the estimates that sit on a bound (sets `result.on_bound`).
-
-    On a bound: within a tenth of a standard error of it, or within 1e-3 of the
-    start's distance from it (a log or logistic transform approaches a bound only as its
-    coordinate runs away, so the estimate is then set by the bound, not the data)."""
-    problem = result.extra["problem"]
-    u_std = result.uncertainty.std if result.uncertainty is not None else None
-    result.on_bound = [None] * result.n_physical
-    out = []
-    for i, u in enumerate(problem.unknowns[: result.n_physical]):
-        v = float(result.values[i])
-        se = float(u_std[i]) if u_std is not None else 0.0
-        for side, b in (("lower", u.lower), ("upper", u.upper)):
-            if not math.isfinite(b):
-                continue
-            dist, d0 = abs(v - b), abs(u.start - b)
-            if dist <= 1e-3 * d0 or (math.isfinite(se) and dist <= 0.1 * se):
-                result.on_bound[i] = side
-                out.append(
-                    f"{u.name!r} = {v:.6g} sits on its {side} bound {b:.6g} (standard "
-                    f"error {se:.3g}): the bound, not the data, sets it"
-                )
-    return out

@@ -514,3 +514,34 @@ def _tie_text(d: str, t: Mapping[str, float]) -> str:
     for n, c in t.items():
         parts.append(n if c == 1.0 else f"-{n}" if c == -1.0 else f"{c:g}*{n}")
     return f"{d} -> {', '.join(parts)}"
+
+
+def bound_flags(unknowns, values, std) -> tuple[list, list[str]]:
+    """Which estimates sit on a bound.
+
+    On a bound: within a tenth of a standard error of it, or within 1e-3 of the
+    start's distance from it (a log or logistic transform approaches a bound only as its
+    coordinate runs away, so the estimate is then set by the bound, not the data).
+
+    **Arguments:** the physical `_Unknown`s, their estimates and standard errors (or
+    None).
+
+    **Returns:** `(on_bound, warnings)`: per unknown `"lower"`, `"upper"` or None, and
+    one message per flagged estimate.
+    """
+    on_bound: list = [None] * len(unknowns)
+    out = []
+    for i, u in enumerate(unknowns):
+        v = float(values[i])
+        se = float(std[i]) if std is not None else 0.0
+        for side, b in (("lower", u.lower), ("upper", u.upper)):
+            if not math.isfinite(b):
+                continue
+            dist, d0 = abs(v - b), abs(u.start - b)
+            if dist <= 1e-3 * d0 or (math.isfinite(se) and dist <= 0.1 * se):
+                on_bound[i] = side
+                out.append(
+                    f"{u.name!r} = {v:.6g} sits on its {side} bound {b:.6g} (standard "
+                    f"error {se:.3g}): the bound, not the data, sets it"
+                )
+    return on_bound, out

@@ -424,3 +424,37 @@ def initial_state_warnings(
                     + ("the fit frees it" if free else "check y0 or free_initial=True")
                 )
     return out
+
+
+def unpad(rs: _RecordSet, datas, n: int, preds, n_rows: int):
+    """Per record, per channel the raw residuals (NaN at gaps) and predictions without
+    the padding rows, the residual layout `(record, channel, offset, N, d)` and the
+    rows of the (padded) weighted residual vector to keep (`n`: the state size,
+    `n_rows`: the length of that vector)."""
+    residuals, predictions, layout, keep = [], [], [], []
+    off = poff = 0
+    for k, (r, nm) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
+        rk, pk = {}, {}
+        for j, c in enumerate(nm):
+            ch = r.log[c]
+            N, d = ch.values.shape
+            p, raw = (np.asarray(a)[:N] for a in preds[k][0][j])
+            pk[c] = p
+            rk[c] = np.where(ch.valid, raw, np.nan)
+            layout.append((k, c, off, N, d))
+            off += N * d
+            # The padding rows (zero weight, after the channel's samples) are dropped.
+            keep.append(poff + np.arange(N * d))
+            poff += datas[k].channels[j].mask.shape[0] * d
+        K = int(r.segments)
+        if K > 1:
+            layout.append((k, "#continuity", off, K - 1, n))
+            off += (K - 1) * n
+            keep.append(poff + np.arange((K - 1) * n))
+            poff += (K - 1) * n
+        residuals.append(rk)
+        predictions.append(pk)
+    if poff < n_rows:
+        layout.append((-1, "#prior", off, n_rows - poff, 1))
+        keep.append(np.arange(poff, n_rows))
+    return residuals, predictions, layout, np.concatenate(keep)
