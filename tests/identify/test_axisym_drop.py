@@ -26,9 +26,12 @@ def test_axisymmetric_drop_recovers_the_apparent_masses(tmp_path):
     rows = {r["name"]: r for r in s["parameters"]}
     att = [n for n in rows if n.startswith("y0.attitude")]
     # Every parameter within 3 standard errors of the truth, except the initial
-    # attitude: the record prefers an attitude about 0.5 deg from the truth (its cost
-    # at the truth is higher than at the estimate, by far more than the noise
-    # explains; open question), so the attitude is held to 1 deg.
+    # attitude, held to 1 deg: the fit ends about 0.5 deg from the true attitude
+    # (z about -5 about body y), with a cost 197 below the cost at the truth. Open:
+    # at the true (planar-swing) start the forward-mode Jacobian of the gyro rows
+    # differs from central differences by ~6 %, independent of rtol (1e-7 and 1e-11),
+    # while at the offset start they agree to 2e-6; suspect the derivative of the
+    # axisymmetric aerodynamics near axial flow.
     for n, r in rows.items():
         if n not in att:
             assert abs(r["z"]) <= 3, (n, r)
