@@ -92,6 +92,8 @@ def test_a_tie_moves_every_tied_leaf_and_is_reported():
     np.testing.assert_allclose(res.jacobian[:, 0], col, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.slow  # two fits of other structures (~30 s); the warnings themselves are
+# also checked without a fit in the axisymmetric-preset test
 def test_freeing_a_tied_parameter_separately_unties_it_with_a_warning():
     with pytest.warns(FitWarning, match=r"'b' is free separately: this unties a -> a"):
         res = _fit(Pair(1.3, 0.0), ["a", "b"], log=_log(1.0, 0.3))
