@@ -205,10 +205,12 @@ def load_log_arg(log_path, map_path=None):
     return load_log(log_path, map_path), map_path
 
 
-def _free_specs(system, table, free, system_path):
+def _free_specs(system, table, free, system_path, free_initial=False):
     from ..identify._fit import ParameterSpec
 
-    if not free:
+    if not free and free_initial:
+        free = []
+    elif not free:
         names = list(system.parameter_refs())
         raise ValueError(
             f"no free parameters: give --free NAMES... or a [fit] table with "
@@ -272,7 +274,10 @@ def fit_command(args: argparse.Namespace) -> int:
     doc = load_toml(args.system)
     system = load_system(doc)
     table = read_fit_table(doc, len(system.state_names()))
-    specs = _free_specs(system, table, args.free or table.get("free"), args.system)
+    free_initial = bool(getattr(args, "free_initial", False))
+    specs = _free_specs(
+        system, table, args.free or table.get("free"), args.system, free_initial
+    )
 
     records, held, inputs = [], [], {"system": args.system}
     for k, (log_path, (log, map_path)) in enumerate(zip(log_paths, loaded, strict=True)):
@@ -314,6 +319,7 @@ def fit_command(args: argparse.Namespace) -> int:
         outer_iterations=table.get("outer_iterations", 4),
         start=getattr(args, "start", None) or table.get("start", "given"),
         horizons=getattr(args, "horizons", None) or table.get("horizons"),
+        free_initial=free_initial,
         progress=None if quiet else True,
     )
     out = args.out

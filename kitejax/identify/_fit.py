@@ -38,7 +38,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import jax
@@ -47,7 +48,15 @@ import numpy as np
 
 from ..systems._base import AbstractSystem
 from ._equation_error import equation_error_start
-from ._parameters import ParameterSpec, make_unknowns, resolve_parameters
+from ._parameters import (
+    ParameterSpec,
+    _tie_text,
+    bound_flags,
+    initial_state_names,
+    make_unknowns,
+    resolve_parameters,
+    resolve_ties,
+)
 from ._problem import (
     _LSQFn,
     _nonfinite_channels,
@@ -63,8 +72,10 @@ from ._records import (
     _noise_residual,
     _RecordSet,
     _rms,
+    initial_state_warnings,
     prepare_records,
     record_grids,
+    unpad,
 )
 from ._solver import (
     _N_MODEL_EVALUATIONS,
@@ -83,11 +94,17 @@ __all__ = [
     "FitError",
     "FitRecord",
     "FitResult",
+    "FitWarning",
     "ParameterSpec",
     "equation_error_start",
     "fit",
     "resolve_parameters",
 ]
+
+
+class FitWarning(UserWarning):
+    """Something a fit noticed and went on with: a broken preset tie, an estimate on a
+    bound, an initial state far from the log (also in `FitResult.warnings`)."""
 
 
 class FitError(RuntimeError):
@@ -117,6 +134,12 @@ class FitResult:
     - `n_iterations`, `n_evaluations` (model evaluations with Jacobian), `wall_time`.
     - `covariance`, `covariance_coloured`, ... are filled by
       `kitejax.identify.analyse` (called by `fit` unless `uncertainty=False`).
+    - `ties`: per free parameter that drives tied ones, the tie as text
+      (`"lambda_22 -> lambda_22, lambda_33"`).
+    - `on_bound`: per free parameter `"lower"`, `"upper"` or None: the estimate sits
+      on that bound (within 0.1 standard errors, or 1e-3 of its start distance).
+    - `warnings`: what the fit noticed beyond identifiability: broken ties, estimates
+      on a bound, an initial state far from the log.
     """
 
     names: list[str]
@@ -144,6 +167,9 @@ class FitResult:
     gradient_cosine: float = float("nan")
     uncertainty: Any = None
     extra: dict = dataclasses.field(default_factory=dict)
+    ties: dict[str, str] = dataclasses.field(default_factory=dict)
+    on_bound: list = dataclasses.field(default_factory=list)
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -182,6 +208,8 @@ def fit(
     learning_rate: float = 1e-2,
     fd_step: float | None = None,
     start: Literal["given", "equation-error"] = "given",
+    ties: bool | Mapping[str, Mapping[str, float] | None] | None = None,
+    free_initial: bool = False,
     uncertainty: bool = True,
     throw: bool = False,
     progress: Callable[[str], None] | bool | None = None,
@@ -237,6 +265,15 @@ def fit(
     - `uncertainty`: run `kitejax.identify._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
       result with a non-converged status.
+    - `ties`: preset ties between system parameters (see
+      `kitejax.identify._parameters.resolve_ties`): `None` (default) keeps the
+      system's (freeing `lambda_22` of an axisymmetric apparent mass moves
+      `lambda_33` with it), `False` drops them, a mapping `name -> {name: coefficient}`
+      adds or replaces ties and `name -> None` removes one. Freeing a tied parameter
+      separately unties it; every broken preset tie is a warning.
+    - `free_initial`: also free the whole initial state of every record (position,
+      velocity, rates, and the attitude as `y0.attitude[0..2]`: a rotation about the
+      body axes from the given start attitude) where the free list does not name it.
     - `progress`: callable receiving one line per iteration, `True` for stderr, `None`/
       `False` for silence.
 
@@ -272,11 +309,16 @@ def fit(
     )
     say = _default_progress if progress is True else (progress or (lambda m: None))
 
+    free = _free_list(system, free, free_initial)
     rs = prepare_records(system, records)
     if opts.start == "equation-error":
         system = _equation_error_system(system, rs, free, say)
     resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
-    setup = _set_up(system, rs, resolved, cfg, opts)
+    links, notes = resolve_ties(system, resolved, ties)
+    notes += initial_state_warnings(system, rs, free=free_initial)
+    for msg in notes:
+        warnings.warn(msg, FitWarning, stacklevel=2)
+    setup = _set_up(system, rs, resolved, links, cfg, opts)
     progress_ = _start_noise(setup, opts, say)
     progress_ = _horizon_stages(setup, progress_, opts, say)
     progress_ = _outer_iterations(setup, progress_, opts, say)
@@ -292,6 +334,10 @@ def fit(
         from ._uncertainty import analyse
 
         result.uncertainty = analyse(result)
+    u_std = result.uncertainty.std if result.uncertainty is not None else None
+    physical = result.extra["problem"].unknowns[: result.n_physical]
+    result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
+    result.warnings = notes + bound_notes
     result.wall_time = time.perf_counter() - t_start
     if opts.throw and result.status != "converged":
         raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
@@ -411,20 +457,33 @@ def _equation_error_system(system, rs: _RecordSet, free, say) -> AbstractSystem:
     return system
 
 
-def _set_up(system, rs: _RecordSet, resolved, cfg: _SimConfig, opts) -> _Setup:
+def _set_up(system, rs: _RecordSet, resolved, links, cfg: _SimConfig, opts) -> _Setup:
     """Stage: the record data and weights, the unknowns and the residual problem.
 
     **Arguments:**
 
     - `system`: the system at the start values; `rs`: the `_RecordSet`.
-    - `resolved`: the output of [`resolve_parameters`][].
+    - `resolved`: the output of [`resolve_parameters`][]; `links`: the ties of the
+      free system parameters (from `resolve_ties`).
     - `cfg`: the `_SimConfig`; `opts`: the `_FitOptions`.
 
-    **Returns:** the `_Setup`.
+    **Returns:** the `_Setup`. Raises `ValueError` when the start values describe an
+    inadmissible system (`AbstractSystem.admissible`).
     """
+    adm = system.admissible()
+    if adm is not None and not bool(adm):
+        raise ValueError(
+            f"the start values describe an inadmissible {type(system).__name__} (a "
+            f"non-positive mass or inertia, a negative apparent-mass diagonal or a "
+            f"total mass matrix that is not positive definite); fix the start values"
+        )
     datas, spans, seg_states = record_grids(system, rs, cfg)
-    root = make_root(system, rs.measurements, rs.y0s, seg_states)
-    unknowns = make_unknowns(resolved, root, seg_states, datas)
+    att = [
+        any(kind == "attitude" and k == j for _, kind, k, _, _ in resolved)
+        for j in range(len(rs.records))
+    ]
+    root = make_root(system, rs.measurements, rs.y0s, seg_states, att)
+    unknowns = make_unknowns(resolved, root, seg_states, datas, links)
     problem, theta0 = make_problem(root, datas, unknowns, cfg)
     fd_step = opts.fd_step
     if fd_step is None:
@@ -705,7 +764,10 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
     J_phys = J_theta / np.where(dp_diag != 0, dp_diag, 1.0)[None, :]
     root_fin = problem.root_at(theta)
     preds = _evaluate_jit(lsq, theta, w)[0]
-    residuals, predictions, layout, keep = _unpad(setup, preds, r_fin.shape[0])
+    n = problem.root.y0s[0].shape[0]
+    residuals, predictions, layout, keep = unpad(
+        setup.rs, setup.datas, n, preds, r_fin.shape[0]
+    )
     J_phys, r_fin = J_phys[keep], r_fin[keep]
     rs, unknowns = setup.rs, problem.unknowns
     result = FitResult(
@@ -725,7 +787,7 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
         residuals=residuals,
         predictions=predictions,
         system=root_fin.system,
-        y0s=[np.asarray(y) for y in root_fin.y0s],
+        y0s=[np.asarray(root_fin.initial_state(k)) for k in range(len(rs.records))],
         measurements=list(root_fin.measurements),
         history=st.history,
         n_iterations=st.iterations,
@@ -743,38 +805,18 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
     result.extra["free_specs"] = [
         ParameterSpec(f) if isinstance(f, str) else f for f in free
     ]
+    result.ties = {
+        u.name: _tie_text(u.name, {u.name: 1.0, **dict(u.tied)})
+        for u in unknowns
+        if u.tied
+    }
     return result
 
 
-def _unpad(setup: _Setup, preds, n_rows: int):
-    """Per record, per channel the raw residuals (NaN at gaps) and predictions without
-    the padding rows, the residual layout `(record, channel, offset, N, d)` and the
-    rows of the (padded) weighted residual vector to keep."""
-    residuals, predictions, layout, keep = [], [], [], []
-    off = poff = 0
-    rs, n = setup.rs, setup.problem.root.y0s[0].shape[0]
-    for k, (r, nm) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
-        rk, pk = {}, {}
-        for j, c in enumerate(nm):
-            ch = r.log[c]
-            N, d = ch.values.shape
-            p, raw = (np.asarray(a)[:N] for a in preds[k][0][j])
-            pk[c] = p
-            rk[c] = np.where(ch.valid, raw, np.nan)
-            layout.append((k, c, off, N, d))
-            off += N * d
-            # The padding rows (zero weight, after the channel's samples) are dropped.
-            keep.append(poff + np.arange(N * d))
-            poff += setup.datas[k].channels[j].mask.shape[0] * d
-        K = int(r.segments)
-        if K > 1:
-            layout.append((k, "#continuity", off, K - 1, n))
-            off += (K - 1) * n
-            keep.append(poff + np.arange((K - 1) * n))
-            poff += (K - 1) * n
-        residuals.append(rk)
-        predictions.append(pk)
-    if poff < n_rows:
-        layout.append((-1, "#prior", off, n_rows - poff, 1))
-        keep.append(np.arange(poff, n_rows))
-    return residuals, predictions, layout, np.concatenate(keep)
+def _free_list(system, free, free_initial: bool) -> list:
+    """The free list, with the whole initial state added for `free_initial`."""
+    free = list(free)
+    if not free_initial:
+        return free
+    given = {f if isinstance(f, str) else f.name for f in free}
+    return free + [n for n in initial_state_names(system) if n not in given]

@@ -374,3 +374,87 @@ def _segment_starts(system, r: FitRecord, k: int, d: _RecordData, y0, cfg):
         )
     scale = np.std(ys, axis=0) + 1e-3 * (np.max(np.abs(ys), axis=0) + 1.0)
     return jnp.asarray(ys[1:-1]), scale
+
+
+# Kinds checked against the initial state, with the smallest offset worth a warning.
+_START_CHECKS = {
+    "position_ned": ("position", 1.0, "m"),
+    "velocity_ned": ("velocity", 0.5, "m/s"),
+}
+
+
+def initial_state_warnings(
+    system: AbstractSystem, rs: _RecordSet, free: bool = False
+) -> list[str]:
+    """Stage: compare every record's initial state with its log's first GNSS samples.
+
+    The position and velocity the measurement models predict from `y0` at the start
+    are compared with the first valid sample within 1 s of it.
+
+    **Arguments:** the system (at the start values), the `_RecordSet`, and whether the
+    fit frees the initial state anyway.
+
+    **Returns:** one message per record and quantity where the two differ by more
+    than 3 noise standard deviations (and at least 1 m or 0.5 m/s).
+    """
+    out = []
+    for k, (r, names) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
+        for nm in names:
+            ch = r.log[nm]
+            if ch.kind not in _START_CHECKS:
+                continue
+            what, floor, unit = _START_CHECKS[ch.kind]
+            tm = np.asarray(ch.model_times)
+            t0 = float(tm[0]) if r.t0 is None else float(r.t0)
+            ok = np.flatnonzero(ch.valid.all(axis=1) & (tm >= t0) & (tm <= t0 + 1.0))
+            if ok.size == 0:
+                continue
+            i = int(ok[0])
+            meas = rs.measurements[k][nm]
+            m = np.asarray(meas(system, tm[i], rs.y0s[k], r.controls))
+            off = float(np.linalg.norm(np.asarray(ch.values[i]) - m))
+            sig = 0.0 if ch.sigma is None else float(np.linalg.norm(ch.sigma))
+            if ch.markov_sigma is not None:
+                sig = math.hypot(sig, float(np.linalg.norm(ch.markov_sigma)))
+            if off > max(3.0 * sig, floor):
+                out.append(
+                    f"record {k}: the initial {what} is {off:.3g} {unit} from the "
+                    f"log's first {nm!r} sample (t = {tm[i]:.6g} s; noise {sig:.3g} "
+                    f"{unit}): "
+                    + ("the fit frees it" if free else "check y0 or free_initial=True")
+                )
+    return out
+
+
+def unpad(rs: _RecordSet, datas, n: int, preds, n_rows: int):
+    """Per record, per channel the raw residuals (NaN at gaps) and predictions without
+    the padding rows, the residual layout `(record, channel, offset, N, d)` and the
+    rows of the (padded) weighted residual vector to keep (`n`: the state size,
+    `n_rows`: the length of that vector)."""
+    residuals, predictions, layout, keep = [], [], [], []
+    off = poff = 0
+    for k, (r, nm) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
+        rk, pk = {}, {}
+        for j, c in enumerate(nm):
+            ch = r.log[c]
+            N, d = ch.values.shape
+            p, raw = (np.asarray(a)[:N] for a in preds[k][0][j])
+            pk[c] = p
+            rk[c] = np.where(ch.valid, raw, np.nan)
+            layout.append((k, c, off, N, d))
+            off += N * d
+            # The padding rows (zero weight, after the channel's samples) are dropped.
+            keep.append(poff + np.arange(N * d))
+            poff += datas[k].channels[j].mask.shape[0] * d
+        K = int(r.segments)
+        if K > 1:
+            layout.append((k, "#continuity", off, K - 1, n))
+            off += (K - 1) * n
+            keep.append(poff + np.arange((K - 1) * n))
+            poff += (K - 1) * n
+        residuals.append(rk)
+        predictions.append(pk)
+    if poff < n_rows:
+        layout.append((-1, "#prior", off, n_rows - poff, 1))
+        keep.append(np.arange(poff, n_rows))
+    return residuals, predictions, layout, np.concatenate(keep)
