@@ -10,6 +10,11 @@ for one flight; batching is vmap's job). Each member reports its own `success`,
 - Several devices: the batch axis is sharded over a 1-D `jax.sharding.Mesh` of all
   devices (members padded to a multiple of the device count); on one device this is
   plain vmap.
+- `method="lockstep"`: the batched Dormand-Prince 5(4) of `_lockstep.py` instead of
+  vmapped diffrax solves: every member steps in one `lax.while_loop` over the whole
+  batch (per-member steps, saves and status), the batch split over the devices with
+  `jax.shard_map` (each device runs its own loop). Several times faster on CPU;
+  forward-mode differentiable only.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..systems._base import AbstractSystem
+from ._lockstep import check_times, lockstep_dp5
 from ._simulate import Trajectory, simulate
 
 __all__ = ["batch_parameters", "simulate_ensemble"]
@@ -92,6 +98,7 @@ def simulate_ensemble(
     controls_batched: bool = False,
     chunk_size: int | None = None,
     shard: bool = True,
+    method: str = "vmap",
     **simulate_kwargs,
 ) -> Trajectory:
     """Simulate an ensemble of systems and/or initial states.
@@ -105,8 +112,16 @@ def simulate_ensemble(
     - `controls`: shared controls, or batched ones (leading axis on every array leaf)
       with `controls_batched=True`.
     - `chunk_size`: members per vmapped chunk, chunks run sequentially by
-      `jax.lax.map` (default: the whole batch in one vmap).
-    - `shard`: shard the batch over all devices when there is more than one.
+      `jax.lax.map` (default: the whole batch in one vmap; for `"lockstep"`, chunks of
+      at most 1000 members per device, which measured fastest on CPU).
+    - `shard`: shard the batch over all devices when there is more than one. On CPU,
+      several host devices come from `XLA_FLAGS=--xla_force_host_platform_device_count=N`
+      set before `jax` is imported (use N = the number of cores).
+    - `method`: `"vmap"` (vmapped [`simulate`][]: any diffrax solver and adjoint,
+      reverse-mode gradients) or `"lockstep"` (the batched Dormand-Prince 5(4) of
+      `kitejax.analysis._lockstep`: much faster for large batches, differentiable in
+      forward mode only, options `rtol`, `atol`, `dt0`, `max_steps`,
+      `stop_at_ground`, `jump_ts`).
     - `simulate_kwargs`: further options of [`simulate`][] (`rtol`, `atol`,
       `max_steps`, `adjoint`, `solver`, ...).
 
@@ -120,12 +135,16 @@ def simulate_ensemble(
 
     devices = jax.devices()
     n_dev = len(devices) if shard else 1
+    if method == "lockstep" and chunk_size is None:
+        chunk_size = _auto_chunk(n, n_dev)
     chunk = n if chunk_size is None else int(chunk_size)
     if chunk < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     # Pad (by repeating the last member) so that chunks and device shards divide the
     # batch evenly; the padding is cut off again before returning.
     unit = int(np.lcm(chunk, n_dev)) if chunk_size is not None else n_dev
+    if method == "lockstep" and chunk_size is not None:
+        unit = chunk * n_dev  # each device runs whole chunks
     total = -(-n // unit) * unit
     sysb, y0b = _pad((systems_batched, y0s), total - n)
     ctrl = _pad(controls, total - n) if controls_batched else controls
@@ -140,7 +159,17 @@ def simulate_ensemble(
     t0 = jnp.asarray(t0, dtype=float)
     t1 = jnp.asarray(t1, dtype=float)
     chunk = None if (chunk_size is None or chunk >= total) else chunk
-    out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, simulate_kwargs)
+    if method == "lockstep":
+        opts = _lockstep_options(simulate_kwargs)
+        ts = jnp.linspace(t0, t1, 201) if ts is None else ts
+        check_times(t0, t1, ts, opts["jump_ts"])
+        out = _run_lockstep(
+            sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, n_dev, opts
+        )
+    elif method == "vmap":
+        out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, simulate_kwargs)
+    else:
+        raise ValueError(f"method must be 'vmap' or 'lockstep', got {method!r}")
     return _unpad(out, n)
 
 
@@ -152,11 +181,11 @@ def _vmapped(controls_batched, t0, t1, ts, kwargs):
     return eqx.filter_vmap(one, in_axes=(eqx.if_array(0), 0, c_axis))
 
 
-@eqx.filter_jit
-def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
-    vm = _vmapped(controls_batched, t0, t1, ts, kwargs)
+def _map_chunks(fn, sysb, y0b, ctrl, chunk, controls_batched):
+    """`fn(systems, y0s, controls)` of a batch, run as `lax.map` over chunks of
+    `chunk` members (`None`: one call on the whole batch)."""
     if chunk is None:
-        return vm(sysb, y0b, ctrl)
+        return fn(sysb, y0b, ctrl)
     total = y0b.shape[0]
     k = total // chunk
 
@@ -174,10 +203,154 @@ def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
     def body(args):
         s, y0, c = args
         cc = eqx.combine(c, static_c) if controls_batched else ctrl
-        return eqx.filter(vm(eqx.combine(s, static_s), y0, cc), eqx.is_array)
+        return eqx.filter(fn(eqx.combine(s, static_s), y0, cc), eqx.is_array)
 
     res = jax.lax.map(body, xs)
-    template = eqx.filter_eval_shape(vm, sysb, y0b, ctrl)
+    template = eqx.filter_eval_shape(fn, sysb, y0b, ctrl)
     _, static_out = eqx.partition(template, eqx.is_array)
     flat = jax.tree_util.tree_map(lambda x: x.reshape((total,) + x.shape[2:]), res)
     return eqx.combine(flat, static_out)
+
+
+@eqx.filter_jit
+def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
+    vm = _vmapped(controls_batched, t0, t1, ts, kwargs)
+    return _map_chunks(vm, sysb, y0b, ctrl, chunk, controls_batched)
+
+
+# Members per lock-step chunk by default: measured on a 2-core CPU (planar seed-001
+# ensemble, experiments/bench_planar_ensemble.py), chunks of 500-1000 members keep a
+# chunk's stages in cache and ran 1.5-1.8x faster than one 10,000-member loop.
+_LOCKSTEP_CHUNK = 1000
+
+
+def _auto_chunk(n: int, n_dev: int) -> int | None:
+    """Equal chunks of at most `_LOCKSTEP_CHUNK` members per device (None: one)."""
+    per_dev = -(-n // n_dev)
+    count = -(-per_dev // _LOCKSTEP_CHUNK)
+    return None if count <= 1 else -(-per_dev // count)
+
+
+_LOCKSTEP_DEFAULTS = dict(
+    rtol=1e-8, atol=1e-10, dt0=None, max_steps=100_000, stop_at_ground=True, jump_ts=None
+)
+
+
+def _lockstep_options(kwargs) -> dict:
+    unknown = sorted(set(kwargs) - set(_LOCKSTEP_DEFAULTS))
+    if unknown:
+        raise ValueError(
+            f"method='lockstep' does not take {unknown} (its own Dormand-Prince 5(4), "
+            f"forward mode only); options: {sorted(_LOCKSTEP_DEFAULTS)}. Use "
+            f"method='vmap' for other diffrax solvers or adjoints"
+        )
+    opts = {**_LOCKSTEP_DEFAULTS, **kwargs}
+    if opts["jump_ts"] is not None:
+        opts["jump_ts"] = jnp.asarray(opts["jump_ts"], dtype=float)
+    return opts
+
+
+def _batched_functions(sysb, ctrl, controls_batched, stop_at_ground, t0, y0b):
+    """The vmapped vector field and termination height of a (shard of a) batch, on
+    states with the members last, `(n, B)`."""
+    dyn, static = eqx.partition(sysb, eqx.is_array)
+    if controls_batched:
+        dyn_c, static_c = eqx.partition(ctrl, eqx.is_array)
+    else:
+        dyn_c, static_c = None, ctrl
+
+    def member(d, dc):
+        c = eqx.combine(dc, static_c) if controls_batched else static_c
+        return eqx.combine(d, static), c
+
+    c_axis = 0 if controls_batched else None
+
+    def field(t, y):
+        def one(d, dc, t_, y_):
+            s, c = member(d, dc)
+            return s.vector_field(t_, y_, c)
+
+        return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=1)(dyn, dyn_c, t, y)
+
+    first = eqx.combine(jax.tree_util.tree_map(lambda x: x[0], dyn), static)
+    if not (stop_at_ground and first.termination_height(t0, y0b[0]) is not None):
+        return field, None
+
+    def height(t, y):
+        def one(d, t_, y_):
+            return eqx.combine(d, static).termination_height(t_, y_)
+
+        return jax.vmap(one, in_axes=(0, 0, 1))(dyn, t, y)
+
+    return field, height
+
+
+def _lockstep_shard(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, opts):
+    """The lock-step solve of the members on one device, optionally in chunks."""
+    jump_ts = opts["jump_ts"]
+    solve_opts = {k: opts[k] for k in ("rtol", "atol", "dt0", "max_steps")}
+
+    def solve(s, y0, c):
+        field, height = _batched_functions(
+            s, c, controls_batched, opts["stop_at_ground"], t0, y0
+        )
+        return lockstep_dp5(field, height, y0, t0, t1, ts, jump_ts=jump_ts, **solve_opts)
+
+    return _map_chunks(solve, sysb, y0b, ctrl, chunk, controls_batched)
+
+
+@eqx.filter_jit
+def _run_lockstep(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, n_dev, opts):
+    if n_dev == 1:
+        return _lockstep_shard(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, opts)
+    per_dev = y0b.shape[0] // n_dev
+    chunk = None if (chunk is None or chunk >= per_dev) else chunk
+    if chunk is not None and per_dev % chunk:
+        raise ValueError(
+            f"chunk_size {chunk} must divide the members per device ({per_dev})"
+        )
+    mesh = Mesh(np.asarray(jax.devices()[:n_dev]), ("members",))
+    batched = PartitionSpec("members")
+    dyn_s, static_s = eqx.partition(sysb, eqx.is_array)
+    dyn_c, static_c = eqx.partition(ctrl, eqx.is_array)
+    c_spec = batched if controls_batched else PartitionSpec()
+    dyn_o, static_o = eqx.partition(opts, eqx.is_array)
+
+    def local(ds, y0, dc, t0_, t1_, ts_, do):
+        out = _lockstep_shard(
+            eqx.combine(ds, static_s),
+            y0,
+            eqx.combine(dc, static_c),
+            t0_,
+            t1_,
+            ts_,
+            chunk,
+            controls_batched,
+            eqx.combine(do, static_o),
+        )
+        return eqx.filter(out, eqx.is_array)
+
+    template = eqx.filter_eval_shape(
+        _lockstep_shard, sysb, y0b, ctrl, t0, t1, ts, None, controls_batched, opts
+    )
+    arrays_out, static_out = eqx.partition(
+        template, lambda x: isinstance(x, jax.ShapeDtypeStruct)
+    )
+    specs = lambda tree, spec: jax.tree_util.tree_map(lambda _: spec, tree)  # noqa: E731
+    sharded = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(
+            specs(dyn_s, batched),
+            batched,
+            specs(dyn_c, c_spec),
+            PartitionSpec(),
+            PartitionSpec(),
+            PartitionSpec(),
+            specs(dyn_o, PartitionSpec()),
+        ),
+        out_specs=specs(arrays_out, batched),
+        check_vma=False,
+    )
+    out = sharded(dyn_s, y0b, dyn_c, t0, t1, ts, dyn_o)
+    return eqx.combine(out, static_out)

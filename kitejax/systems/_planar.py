@@ -385,7 +385,11 @@ class PlanarParachuteLoad(AbstractSystem):
         with `M1 = m_p + m_ax + m_L`, `M2 = m_p + m_ay + m_L`. The mass matrix is
         triangular (eq 24 alone gives `w'`), so it is solved by substitution.
         """
-        vx, vy, w, theta = y_bar[0], y_bar[1], y_bar[2], y_bar[3]
+        return jnp.stack(self._rates(y_bar[0], y_bar[1], y_bar[2], y_bar[3]))
+
+    def _rates(self, vx, vy, w, theta):
+        """The four dimensionless rates as separate scalars (no stacking: keeps a
+        vmapped batch in a few fused loops)."""
         m1 = self.m_p + self.m_ax + self.m_L
         m2 = self.m_p + self.m_ay + self.m_L
         inertia = self.I_cm + self.I_a
@@ -402,15 +406,21 @@ class PlanarParachuteLoad(AbstractSystem):
         dw = self.L1 * n_bar / inertia
         dvy = (self.m_ay * self.L2 * dw - n_bar - w_bar * jnp.sin(theta)) / m2 - vx * w
         dvx = (-self.m_ax * self.L2 * w**2 - t_bar + w_bar * jnp.cos(theta)) / m1 + vy * w
-        return jnp.stack([dvx, dvy, dw, w])
+        return dvx, dvy, dw, w
 
     def vector_field(self, t, y: Float[Array, " 4"], controls) -> Float[Array, " 4"]:
         """`dy/dt` in the system's units (SI with scales, else per `tau`)."""
         del t, controls  # autonomous and uncontrolled
         if not self.is_dimensional:
             return self.dimensionless_vector_field(y)
-        scale = self._state_scale()
-        return self.dimensionless_vector_field(y / scale) * scale / self.time_scale()
+        # y = (v0 vx_bar, v0 vy_bar, w_bar / t_s, theta) with t_s = r / v0, written per
+        # component (a stacked scale vector doubled the cost of a vmapped batch).
+        r, _, g = self._require_scales("vector_field")
+        v0 = jnp.sqrt(2.0 * (self.m_p + self.m_L) * g * r / self.C_T)
+        inv_ts = v0 / r
+        dvx, dvy, dw, w = self._rates(y[0] / v0, y[1] / v0, y[2] / inv_ts, y[3])
+        acc = v0 * inv_ts
+        return jnp.stack([dvx * acc, dvy * acc, dw * inv_ts**2, w * inv_ts])
 
     def state_names(self) -> tuple[str, ...]:
         if self.is_dimensional:
