@@ -13,7 +13,9 @@ section).
 Details:
 
 - Saved states come from the 4th-order dense output of DOPRI5 (Hairer's CONTD5), so
-  save times do not shorten the steps; steps land exactly on `t1` and on `jump_ts`.
+  save times do not shorten the steps; steps land exactly on `t1`, and on each of
+  `jump_ts` from both sides (a step ends just before it, the next starts just after it
+  with a fresh derivative: controls may step there).
 - Error norm: RMS over the state of `err / (atol + rtol max(|y0|, |y1|))` (diffrax's
   and Hairer's); integral controller `dt *= clip(0.9 err^(-1/5), 0.2, 10)`, no growth
   after a rejection; Hairer's initial step (`dt0=None`).
@@ -210,10 +212,14 @@ def _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol):
         active = c.status == _RUNNING
         # Steps land on t1 and on the jumps, and pass at most _WINDOW save times
         # (saved from the dense output).
-        target = jnp.minimum(jumps_ext[c.j], t1)
-        target = jnp.minimum(target, ts_ext[c.k + _WINDOW - 1])
+        t_jump = jumps_ext[c.j]
+        target = jnp.minimum(jnp.minimum(t_jump, t1), ts_ext[c.k + _WINDOW - 1])
         hit = c.t + 1.01 * c.dt >= target
-        dt = jnp.where(hit, target - c.t, c.dt)
+        # A step onto a jump ends just before it (the controls may step there); the
+        # next one starts just after it, with a fresh derivative.
+        at_jump = hit & (t_jump <= target)
+        end = jnp.where(at_jump, jnp.nextafter(target, -jnp.inf), target)
+        dt = jnp.where(hit, end - c.t, c.dt)
         y1, f1, err, dense = _dp5_step(field, c.t, c.y, c.f, dt)
         scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y1))
         en = _rms(err / scale)
@@ -224,7 +230,7 @@ def _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol):
         factor = jnp.clip(factor, _FAC_MIN, _FAC_MAX)
         factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
         dt_next = jax.lax.stop_gradient(dt * factor)
-        t_new = jnp.where(hit, target, c.t + dt)
+        t_new = jnp.where(hit, end, c.t + dt)
 
         event = jnp.zeros_like(accept)
         t_acc, y_acc = t_new, y1
@@ -241,6 +247,13 @@ def _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol):
 
         k, ys = _save(c, ts_ext, c.t, dt, dense, jnp.where(accept, t_acc, -jnp.inf))
         finished = accept & hit & (target >= t1) & ~event
+        jumped = accept & at_jump & ~event
+        t_acc = jnp.where(jumped, jnp.nextafter(target, jnp.inf), t_acc)
+        f_acc = jax.lax.cond(
+            jnp.any(jumped),
+            lambda: jnp.where(jumped[None, :], field(t_acc, y_acc), f1),
+            lambda: f1,
+        )
         tiny = dt <= 1e-14 * jnp.maximum(jnp.abs(c.t), jnp.abs(t1))
         failed = active & ~accept & tiny
         status = jnp.where(finished, _DONE, c.status)
@@ -250,10 +263,10 @@ def _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol):
             i=c.i + 1,
             t=jnp.where(accept, t_acc, c.t),
             y=jnp.where(accept[None, :], y_acc, c.y),
-            f=jnp.where(accept[None, :], f1, c.f),
+            f=jnp.where(accept[None, :], f_acc, c.f),
             dt=jnp.where(active, dt_next, c.dt),
             k=k,
-            j=c.j + (accept & hit & (jumps_ext[c.j] <= target)).astype(c.j.dtype),
+            j=c.j + jumped.astype(c.j.dtype),
             status=status,
             nsteps=c.nsteps + active.astype(c.nsteps.dtype),
             ys=ys,
