@@ -18,6 +18,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+# The drag-fall system of test_ensemble.py (a vertical fall with quadratic drag, an
+# optional control force, ground impact at h = 0): BASE, and the drags KS.
+from test_ensemble import BASE, KS  # noqa: E402  (tests/analysis is on sys.path)
+
 import kitejax as kj
 from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
 
@@ -25,35 +29,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 SEED001 = os.path.join(HERE, "..", "..", "data", "systems", "seed001.toml")
 
 
-class _DragFall(kj.AbstractSystem):
-    """Vertical fall with quadratic drag and an optional control force."""
-
-    k: jax.Array
-    g: jax.Array
-
-    def state_names(self):
-        return ("h (m)", "vz_up (m/s)")
-
-    def vector_field(self, t, y, controls):
-        u = 0.0 if controls is None else controls(t)[0]
-        return jnp.stack([y[1], -self.g - self.k * y[1] * jnp.abs(y[1]) + u])
-
-    def outputs(self, t, y, controls):
-        return {"h": y[0]}
-
-    def termination_height(self, t, y):
-        return y[0]
-
-    def parameter_refs(self):
-        return {
-            "k": kj.ParamRef(lambda s: s.k, positive=True),
-            "g": kj.ParamRef(lambda s: s.g),
-        }
-
-
-BASE = _DragFall(k=jnp.array(0.02), g=jnp.array(9.81))
 TS = jnp.linspace(0.0, 20.0, 41)
-KS = jnp.array([[0.01], [0.02], [0.05], [0.1], [0.3]])
 Y0S = jnp.array([[500.0, 0.0], [100.0, 3.0], [800.0, -2.0], [50.0, 0.0], [300.0, 1.0]])
 TIGHT = dict(rtol=1e-10, atol=1e-10)
 
@@ -186,6 +162,7 @@ def test_jumps_of_the_controls_and_chunks():
         )
 
 
+@pytest.mark.slow
 def test_forward_mode_derivatives_against_finite_differences():
     y0s = jnp.array([[2000.0, -5.0], [60.0, 0.0]])  # member 1 lands within 20 s
 
