@@ -114,9 +114,11 @@ def simulate_ensemble(
     - `chunk_size`: members per vmapped chunk, chunks run sequentially by
       `jax.lax.map` (default: the whole batch in one vmap; for `"lockstep"`, chunks of
       at most 1000 members per device, which measured fastest on CPU).
-    - `shard`: shard the batch over all devices when there is more than one. On CPU,
-      several host devices come from `XLA_FLAGS=--xla_force_host_platform_device_count=N`
-      set before `jax` is imported (use N = the number of cores).
+    - `shard`: shard the batch over all devices when there is more than one (for
+      `"lockstep"`, from 1000 members per device on, where it measured faster). On
+      CPU, several host devices come from
+      `XLA_FLAGS=--xla_force_host_platform_device_count=N` set before `jax` is
+      imported (use N = the number of cores).
     - `method`: `"vmap"` (vmapped [`simulate`][]: any diffrax solver and adjoint,
       reverse-mode gradients) or `"lockstep"` (the batched Dormand-Prince 5(4) of
       `kitejax.analysis._lockstep`: much faster for large batches, differentiable in
@@ -135,6 +137,8 @@ def simulate_ensemble(
 
     devices = jax.devices()
     n_dev = len(devices) if shard else 1
+    if method == "lockstep" and n < _LOCKSTEP_SHARD_MIN * n_dev:
+        n_dev = 1  # small batches: the per-iteration cost of the sharded loop wins
     if method == "lockstep" and chunk_size is None:
         chunk_size = _auto_chunk(n, n_dev)
     chunk = n if chunk_size is None else int(chunk_size)
@@ -222,6 +226,10 @@ def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
 # ensemble, experiments/bench_planar_ensemble.py), chunks of 500-1000 members keep a
 # chunk's stages in cache and ran 1.5-1.8x faster than one 10,000-member loop.
 _LOCKSTEP_CHUNK = 1000
+# Fewest members per device for which the lock-step batch is sharded: below ~1000 per
+# device the sharded loop's fixed cost per iteration outweighed the second core
+# (experiments/bench_scaling.py).
+_LOCKSTEP_SHARD_MIN = 1000
 
 
 def _auto_chunk(n: int, n_dev: int) -> int | None:

@@ -207,7 +207,9 @@ def test_sharded_over_four_cpu_devices_equals_unsharded():
         assert len(jax.devices()) == 4, jax.devices()
         import sys; sys.path.insert(0, {HERE!r})
         from test_ensemble_fast import _planar_batch, BASE, KS, Y0S, TS
+        import kitejax.analysis._ensemble as ens
         from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
+        ens._LOCKSTEP_SHARD_MIN = 1  # shard even these small batches
         # 7 members over 4 devices (padded), with and without chunks.
         sysb, y0s = _planar_batch(n=7)
         kw = dict(ts=jnp.linspace(0.0, 10.0, 51), method="lockstep", rtol=1e-8,
