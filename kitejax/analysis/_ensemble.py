@@ -115,7 +115,7 @@ def simulate_ensemble(
       `jax.lax.map` (default: the whole batch in one vmap; for `"lockstep"`, chunks of
       at most 1000 members per device, which measured fastest on CPU).
     - `shard`: shard the batch over all devices when there is more than one (for
-      `"lockstep"`, from 1000 members per device on, where it measured faster). On
+      `"lockstep"`, from 500 members per device on, where it measured faster). On
       CPU, several host devices come from
       `XLA_FLAGS=--xla_force_host_platform_device_count=N` set before `jax` is
       imported (use N = the number of cores).
@@ -226,10 +226,11 @@ def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
 # ensemble, experiments/bench_planar_ensemble.py), chunks of 500-1000 members keep a
 # chunk's stages in cache and ran 1.5-1.8x faster than one 10,000-member loop.
 _LOCKSTEP_CHUNK = 1000
-# Fewest members per device for which the lock-step batch is sharded: below ~1000 per
-# device the sharded loop's fixed cost per iteration outweighed the second core
-# (experiments/bench_scaling.py).
-_LOCKSTEP_SHARD_MIN = 1000
+# Fewest members per device for which the lock-step batch is sharded: with 50 per
+# device the sharded loop's fixed cost per iteration outweighed the second core, with
+# 500 they were even for the planar system and sharding won for the canopy
+# (experiments/bench_scaling.py, bench_canopy_ensemble.py).
+_LOCKSTEP_SHARD_MIN = 500
 
 
 def _auto_chunk(n: int, n_dev: int) -> int | None:
