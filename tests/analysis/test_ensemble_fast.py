@@ -243,3 +243,15 @@ def test_sharded_over_four_cpu_devices_equals_unsharded():
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "OK" in out.stdout
+
+
+def test_default_chunks_are_equal_and_bounded():
+    from kitejax.analysis._ensemble import _LOCKSTEP_CHUNK, _auto_chunk
+
+    assert _auto_chunk(999, 1) is None and _auto_chunk(2000, 2) is None
+    for n, n_dev in [(10_000, 1), (10_000, 2), (10_001, 2), (2_500, 1), (100_000, 3)]:
+        chunk = _auto_chunk(n, n_dev)
+        per_dev = -(-n // n_dev)
+        count = -(-per_dev // chunk)
+        assert chunk <= _LOCKSTEP_CHUNK
+        assert count * chunk - per_dev < count  # padding below one member per chunk
