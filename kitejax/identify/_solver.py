@@ -75,7 +75,7 @@ def _evaluate_jit(fn, theta, weights):
     point, so the driver's convergence tests and noise re-estimation are free."""
     key = _memo_key(fn, theta, weights)
     if key not in _EVAL_MEMO:
-        solver = _SOLVERS["lm"]
+        solver = _solver_for("lm")
         options = dict(jac="fwd")
         state = _init_state(solver, fn, jnp.asarray(theta), weights, options)
         _solver_step(solver, fn, jnp.asarray(theta), weights, options, state)
@@ -177,11 +177,17 @@ def _decrement(J, r) -> float:
 
 
 # One solver instance per method: jit caches key on the solver's static fields, and a
-# fresh instance per fit would recompile every step function.
-_SOLVERS = {
-    "lm": optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
-    "gn": optx.GaussNewton(rtol=1e-10, atol=1e-12),
-}
+# fresh instance per fit would recompile every step function. Built on first use, not
+# at import: constructing them starts JAX's backend, and `jax.distributed.initialize`
+# must run before that (multi-process Monte Carlo).
+_SOLVERS: dict[str, Any] = {}
+
+
+def _solver_for(method: str):
+    if not _SOLVERS:
+        _SOLVERS["lm"] = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+        _SOLVERS["gn"] = optx.GaussNewton(rtol=1e-10, atol=1e-12)
+    return _SOLVERS[method]
 
 
 @dataclasses.dataclass
@@ -255,7 +261,7 @@ def run_optimistix(
     steps with a small decrease, and at the best point when a step is first rejected:
     Levenberg-Marquardt steps that are rejected at a point that is already
     statistically converged are then not paid for."""
-    solver = _SOLVERS[method]
+    solver = _solver_for(method)
     options = dict(jac="fwd")
     state = _init_state(solver, lsq, theta, w, options)
     y = theta
