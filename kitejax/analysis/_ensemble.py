@@ -135,7 +135,7 @@ def simulate_ensemble(
     if y0s.ndim == 1:
         y0s = jnp.broadcast_to(y0s, (n, y0s.shape[0]))
 
-    devices = jax.devices()
+    devices = jax.local_devices()  # this process's own (one process: all of them)
     n_dev = len(devices) if shard else 1
     if method == "lockstep" and n < _LOCKSTEP_SHARD_MIN * n_dev:
         n_dev = 1  # small batches: the per-iteration cost of the sharded loop wins
@@ -318,7 +318,7 @@ def _run_lockstep(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, n_dev, o
         raise ValueError(
             f"chunk_size {chunk} must divide the members per device ({per_dev})"
         )
-    mesh = Mesh(np.asarray(jax.devices()[:n_dev]), ("members",))
+    mesh = Mesh(np.asarray(jax.local_devices()[:n_dev]), ("members",))
     batched = PartitionSpec("members")
     dyn_s, static_s = eqx.partition(sysb, eqx.is_array)
     dyn_c, static_c = eqx.partition(ctrl, eqx.is_array)

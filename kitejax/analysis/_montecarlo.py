@@ -224,9 +224,8 @@ def run_montecarlo(
     """
     n = design.values.shape[0]
     if split_processes and jax.process_count() > 1:
-        # `simulate_ensemble` shards over `jax.devices()`, which spans every process
-        # here: each process runs its slice on its own devices instead.
-        simulate_kwargs.setdefault("shard", False)
+        # Each process runs its slice, sharded over its own local devices
+        # (`simulate_ensemble` uses `jax.local_devices()`), and the slices are gathered.
         sl = process_slice(n, jax.process_index(), jax.process_count())
         local = _run_local(system, y0, design.take(sl), t0, t1, controls, chunk_size,
                            progress and jax.process_index() == 0,
