@@ -49,6 +49,7 @@ __all__ = [
     "inertia_tensor",
     "kirchhoff_accelerations",
     "kirchhoff_coriolis",
+    "kirchhoff_rhs",
     "rigid_mass_matrix",
 ]
 
@@ -414,6 +415,29 @@ def kirchhoff_coriolis(p: Vec6, nu: Vec6) -> Vec6:
     return jnp.concatenate([jnp.cross(w, pl), jnp.cross(w, pa) + jnp.cross(v, pl)])
 
 
+def kirchhoff_rhs(
+    M_RB: Float[Array, "6 6"],
+    Lam: Float[Array, "6 6"],
+    nu: Vec6,
+    w_b: Vec3,
+    w_b_dot: Vec3,
+    tau: Vec6,
+) -> Vec6:
+    """Right-hand side of Kirchhoff's equations, `(M_RB + Lambda) nu' = rhs`.
+
+    `rhs = tau - C(M_RB nu, nu) - C(Lambda nu_r, nu_r) + Lambda [w_b'; 0]` (arguments
+    as for [`kirchhoff_accelerations`][]); a multibody assembly adds the attachment
+    forces to it before solving.
+    """
+    nu_r = jnp.concatenate([nu[:3] - w_b, nu[3:]])
+    return (
+        tau
+        - kirchhoff_coriolis(M_RB @ nu, nu)
+        - kirchhoff_coriolis(Lam @ nu_r, nu_r)
+        + Lam[:, :3] @ w_b_dot
+    )
+
+
 def kirchhoff_accelerations(
     M_RB: Float[Array, "6 6"],
     Lam: Float[Array, "6 6"],
@@ -436,13 +460,7 @@ def kirchhoff_accelerations(
 
     **Returns:** `nu'` (body-axis derivatives of `v` and `w`).
     """
-    nu_r = jnp.concatenate([nu[:3] - w_b, nu[3:]])
-    rhs = (
-        tau
-        - kirchhoff_coriolis(M_RB @ nu, nu)
-        - kirchhoff_coriolis(Lam @ nu_r, nu_r)
-        + Lam[:, :3] @ w_b_dot
-    )
+    rhs = kirchhoff_rhs(M_RB, Lam, nu, w_b, w_b_dot, tau)
     # Cholesky: the total matrix is SPD for a physical body (checked at construction).
     factor = jax.scipy.linalg.cho_factor(M_RB + Lam, lower=True)
     return jax.scipy.linalg.cho_solve(factor, rhs)

@@ -1,0 +1,567 @@
+"""Tethers: weightless rigid link, weightless elastic link, lumped-mass elastic thread.
+
+One interface, [`AbstractTether`][] (MODEL.md 4, 4a). A tether joins end `a` to end
+`b`; the assembly (`kitejax.systems.MultiBody`) gives it the positions and velocities
+of its two end points in NED and its unstretched length `L(t)` with its rates (a winch
+changes `L` at its reel-out speed), and the tether returns the forces it applies at its
+ends, the rate of its own state, its tensions and the lumped masses its ends carry.
+
+Conventions:
+
+- Tension `T >= 0` pulls the ends together: with `e` the unit vector from end `a` to
+  end `b`, the force on `a` is `+T e`, on `b` it is `-T e`.
+- Hooke's law of the seed, `f = m_T0 / m_T = 1 + alpha T`, is the strain law
+  `eps = alpha T`, `EA = 1 / alpha` (force units); Kelvin-Voigt damping adds
+  `c_d eps'` (`c_d` in N s, per unit strain rate). With a changing `L(t)` the strain
+  rate is the material one, `eps' = |d|' / l0 - |d| l0' / l0^2`.
+- **Tension only, smoothly.** The tension is
+  `T = s softplus((EA eps + c_d eps') / s)` with the stated width `s = tension_width`
+  (N, default 0.1 N, a static option of each tether): a softplus-smoothed
+  `max(0, EA eps + c_d eps')`, never negative, never pushing, and smooth for
+  gradients. At zero linear tension the smoothed one is `s ln 2`; where the linear
+  tension is below `-10 s` it is under `5e-5 s`, and above `+10 s` it differs from the
+  linear law by less than `5e-5 s`. Choose `s` well below the working tensions (the
+  default suits tensions of tens of newtons and more; the tests use 1e-4 N for a 6 N
+  chain).
+- **Length change.** A winch changes the unstretched length `L(t)`; the thread keeps its
+  node count and every segment shares the change: `l0 = L(t) / N` (uniform
+  distribution over the segments, no node is added or removed). Node masses follow,
+  `m_T0 l0`; the momentum carried by the paid-out material is neglected.
+- **Lumped mass.** N segments; N - 1 interior nodes of mass `m_T0 l0`; the two end
+  half-masses `m_T0 l0 / 2` go to the attached bodies (returned as `mass_a`, `mass_b`
+  for the assembly to carry at the attachment points) or to a ground point. A *free*
+  end (`free_a`/`free_b`, e.g. the lower end of a hanging chain or of a towed cable) is
+  a state node of half mass.
+- **Drag** per segment with the relative wind at its midpoint height (cross-flow
+  principle): `F_n = -0.5 rho d_T |d_j| C_N |u_n| u_n`,
+  `F_t = -0.5 rho pi d_T |d_j| C_f |u_t| u_t` with `u` the segment's midpoint velocity
+  minus the wind, half to each end node. `|u|` is evaluated as
+  `sqrt(|u|^2 + u_eps^2)` (`u_eps = 1e-6 m/s`) so that the drag is differentiable at
+  zero relative speed.
+- **Rigid link.** A bilateral constraint `|d| = L(t)`: the tether gives the assembly
+  the direction `e` and the right-hand side of the acceleration-level constraint
+  `e . (a_b - a_a) = L'' - |d'_perp|^2 / |d| - 2 zeta omega g' - omega^2 g`,
+  `g = |d| - L` (Baumgarte drift stabilisation); the assembly solves the tensions of
+  all rigid links at once with the bodies' mass matrices (apparent mass included). A
+  negative solved tension (the link would go slack) is kept as it is (the constraint
+  is bilateral) and reported: its state is the *slack impulse* `int max(0, -T) dt`
+  (N s), zero exactly when the tension never went negative.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from .._custom_types import Scalar, Vec3
+from .._params import ParamRef
+from ._atmosphere import AbstractAtmosphere
+from ._wind import AbstractWind
+
+__all__ = [
+    "AbstractReel",
+    "AbstractTether",
+    "ElasticLink",
+    "FixedLength",
+    "LumpedThread",
+    "ReelSchedule",
+    "RigidLink",
+    "TetherEnds",
+    "TetherForces",
+    "TetherLength",
+    "smooth_tension",
+]
+
+
+def _positive(name, value):
+    x = jnp.asarray(value, dtype=float)
+    if x.shape != ():
+        raise ValueError(f"{name} must be a scalar, got shape {x.shape}")
+    try:
+        v = float(x)
+    except Exception:  # traced
+        return x
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+    return x
+
+
+def _nonnegative(name, value):
+    x = jnp.asarray(value, dtype=float)
+    if x.shape != ():
+        raise ValueError(f"{name} must be a scalar, got shape {x.shape}")
+    try:
+        v = float(x)
+    except Exception:
+        return x
+    if not (np.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+    return x
+
+
+def smooth_tension(raw: ArrayLike, scale: ArrayLike) -> Array:
+    """`scale * softplus(raw / scale)`: a smooth, strictly positive `max(0, raw)`.
+
+    **Arguments:**
+
+    - `raw`: the linear (Kelvin-Voigt) tension `EA eps + c_d eps'` (N).
+    - `scale`: the smoothing width in force units (`tension_width`).
+
+    **Returns:** the tension (N), `> 0`, equal to `raw` up to `scale * exp(-raw/scale)`
+    for `raw >> scale`.
+    """
+    return scale * jax.nn.softplus(raw / scale)
+
+
+def _safe_norm(x, axis=-1, eps=0.0):
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0) + eps**2), eps)
+
+
+# ------------------------------------------------------------------------- reels
+class AbstractReel(eqx.Module):
+    """Paid-out length of a winch as a function of time (m), with its rates."""
+
+    @abc.abstractmethod
+    def payout(self, t: ArrayLike) -> tuple[Scalar, Scalar, Scalar]:
+        """`(Delta L, Delta L', Delta L'')` at `t`: length paid out since the start
+        (m), reel-out speed (m/s), reel-out acceleration (m/s^2)."""
+
+    @abc.abstractmethod
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        """Named parameters (`get(system) -> self`)."""
+
+
+class FixedLength(AbstractReel):
+    """No reel-out: a fixed anchor."""
+
+    def payout(self, t):
+        z = jnp.zeros((), dtype=jnp.result_type(jnp.asarray(t), float))
+        return z, z, z
+
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        return {}
+
+
+class ReelSchedule(AbstractReel):
+    """Reel-out speed tabulated at times `ts` (a schedule or a logged series),
+    piecewise linear between them and held constant outside; the paid-out length is its
+    exact integral from `ts[0]` (so `L(t)` is C^1 and `L''` piecewise constant).
+
+    **Arguments:**
+
+    - `ts`: strictly increasing times (s), at least two.
+    - `speeds`: reel-out speeds at `ts` (m/s; positive pays out, lengthening the
+      tether). Differentiable leaves (names `<prefix>reel_speed[i]`).
+    """
+
+    ts: Float[Array, " n"]
+    speeds: Float[Array, " n"]
+
+    def __init__(self, ts: ArrayLike, speeds: ArrayLike):
+        ts = jnp.asarray(ts, dtype=float)
+        speeds = jnp.asarray(speeds, dtype=float)
+        if ts.ndim != 1 or ts.shape[0] < 2 or speeds.shape != ts.shape:
+            raise ValueError(
+                f"ReelSchedule needs ts and speeds of equal 1-D shape (>= 2 points), "
+                f"got {ts.shape} and {speeds.shape}"
+            )
+        try:
+            tn = np.asarray(ts)
+            if not np.all(np.diff(tn) > 0):
+                raise ValueError(f"ReelSchedule.ts must increase strictly, got {tn}")
+            if not np.all(np.isfinite(np.asarray(speeds))):
+                raise ValueError("ReelSchedule.speeds must be finite")
+        except jax.errors.TracerArrayConversionError:
+            pass
+        self.ts, self.speeds = ts, speeds
+
+    def payout(self, t):
+        ts, vs = self.ts, self.speeds
+        n = ts.shape[0]
+        t = jnp.asarray(t, dtype=ts.dtype)
+        dt = jnp.diff(ts)
+        cum = jnp.concatenate(
+            [jnp.zeros(1, ts.dtype), jnp.cumsum(0.5 * (vs[1:] + vs[:-1]) * dt)]
+        )
+        tc = jnp.clip(t, ts[0], ts[-1])
+        i = jnp.clip(jnp.searchsorted(ts, tc, side="right") - 1, 0, n - 2)
+        slope = (vs[i + 1] - vs[i]) / dt[i]
+        tau = tc - ts[i]
+        inside = cum[i] + vs[i] * tau + 0.5 * slope * tau**2
+        before = vs[0] * jnp.minimum(t - ts[0], 0.0)
+        after = vs[-1] * jnp.maximum(t - ts[-1], 0.0)
+        in_range = (t >= ts[0]) & (t <= ts[-1])
+        speed = jnp.interp(t, ts, vs)
+        return inside + before + after, speed, jnp.where(in_range, slope, 0.0)
+
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        return {
+            f"{prefix}reel_speed[{k}]": ParamRef(lambda s: get(s).speeds, (k,))
+            for k in range(self.speeds.shape[0])
+        }
+
+
+# ------------------------------------------------------------------ the interface
+class TetherEnds(NamedTuple):
+    """Positions and velocities (NED, m and m/s) of the two end points. For a free end
+    the entries are ignored (the tether's own state holds that node)."""
+
+    p_a: Vec3
+    v_a: Vec3
+    p_b: Vec3
+    v_b: Vec3
+
+
+class TetherLength(NamedTuple):
+    """Unstretched length `L(t)` (m) and its first and second time derivatives."""
+
+    L: Scalar
+    L_dot: Scalar
+    L_ddot: Scalar
+
+
+class TetherForces(NamedTuple):
+    """What a tether returns at one instant.
+
+    - `F_a`, `F_b`: forces on the end points (NED, N), without the end half-masses'
+      inertia and weight (the assembly adds those with `mass_a`, `mass_b`).
+    - `mass_a`, `mass_b`: lumped tether masses carried at the ends (kg).
+    - `rate`: time derivative of the tether's own state.
+    - `tension_a`, `tension_b`: tension at each end (N); for a rigid link zero here
+      (the assembly solves it).
+    - `e`, `constraint_rhs`: for a rigid link, the unit vector a -> b and the
+      right-hand side of the acceleration constraint `e . (a_b - a_a) = rhs`; unused
+      otherwise.
+    - `extra`: per-tether outputs (node positions, segment tensions, ...).
+    """
+
+    F_a: Vec3
+    F_b: Vec3
+    mass_a: Scalar
+    mass_b: Scalar
+    rate: Float[Array, " s"]
+    tension_a: Scalar
+    tension_b: Scalar
+    e: Vec3
+    constraint_rhs: Scalar
+    extra: dict
+
+
+class AbstractTether(eqx.Module):
+    """Base of the tether models. `L0` is the unstretched length at the start (m);
+    a winch adds its payout to it."""
+
+    L0: eqx.AbstractVar[Scalar]
+    is_constraint: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def state_size(self) -> int:
+        """Number of entries of the tether's own state (static)."""
+
+    @abc.abstractmethod
+    def state_labels(self, prefix: str) -> tuple[str, ...]:
+        """Names of its state entries."""
+
+    @abc.abstractmethod
+    def initial_state(self, p_a, p_b, v_a=None, v_b=None) -> Float[Array, " s"]:
+        """A state with the tether straight from `p_a` to `p_b` (for a free end, its
+        given point is the initial position of the free node), node velocities
+        interpolated linearly between `v_a` and `v_b` (default zero)."""
+
+    @abc.abstractmethod
+    def evaluate(
+        self,
+        y: Float[Array, " s"],
+        ends: TetherEnds,
+        length: TetherLength,
+        wind: AbstractWind,
+        atmosphere: AbstractAtmosphere,
+        g: Scalar,
+    ) -> TetherForces:
+        """Forces at the ends, own state rate, tensions at one instant."""
+
+    @abc.abstractmethod
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        """Named parameters with `prefix` (`"tether."`): `L0`, `EA`, ..."""
+
+
+def _zeros3(dtype):
+    return jnp.zeros(3, dtype)
+
+
+def _link_geometry(ends: TetherEnds):
+    d = ends.p_b - ends.p_a
+    dv = ends.v_b - ends.v_a
+    dist = _safe_norm(d)
+    e = d / jnp.where(dist > 0, dist, 1.0)
+    return d, dv, dist, e
+
+
+class RigidLink(AbstractTether):
+    """Weightless inextensible link of length `L(t)` (seed eq 4): a bilateral
+    constraint solved by the assembly (see the module docstring).
+
+    **Arguments:**
+
+    - `L0`: length (m), > 0.
+    - `baumgarte_omega`: drift stabilisation rate (rad/s, static, default 20).
+    - `baumgarte_zeta`: its damping ratio (static, default 1).
+
+    State (1): the slack impulse `int max(0, -T) dt` (N s).
+    """
+
+    L0: Scalar
+    baumgarte_omega: float = eqx.field(static=True)
+    baumgarte_zeta: float = eqx.field(static=True)
+    is_constraint: ClassVar[bool] = True
+
+    def __init__(self, L0, *, baumgarte_omega: float = 20.0, baumgarte_zeta: float = 1.0):
+        self.L0 = _positive("RigidLink.L0", L0)
+        self.baumgarte_omega = float(baumgarte_omega)
+        self.baumgarte_zeta = float(baumgarte_zeta)
+
+    def state_size(self) -> int:
+        return 1
+
+    def state_labels(self, prefix: str) -> tuple[str, ...]:
+        return (f"{prefix}slack_impulse (N s)",)
+
+    def initial_state(self, p_a, p_b, v_a=None, v_b=None):
+        return jnp.zeros(1)
+
+    def evaluate(self, y, ends, length, wind, atmosphere, g):
+        d, dv, dist, e = _link_geometry(ends)
+        rate_along = jnp.dot(e, dv)
+        perp2 = jnp.dot(dv, dv) - rate_along**2
+        gap = dist - length.L
+        gap_dot = rate_along - length.L_dot
+        w, z = self.baumgarte_omega, self.baumgarte_zeta
+        rhs = length.L_ddot - perp2 / dist - 2.0 * z * w * gap_dot - w**2 * gap
+        zero = jnp.zeros((), d.dtype)
+        return TetherForces(
+            _zeros3(d.dtype), _zeros3(d.dtype), zero, zero, jnp.zeros(1, d.dtype),
+            zero, zero, e, rhs, {"length": dist, "gap": gap},
+        )  # fmt: skip
+
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        return {prefix + "L0": ParamRef(lambda s: get(s).L0, positive=True)}
+
+
+class ElasticLink(AbstractTether):
+    """Weightless elastic link: tension-only spring with Kelvin-Voigt damping,
+    `T = smooth_max(0, EA eps + c_d eps')`, `eps = |d| / L - 1`.
+
+    **Arguments:**
+
+    - `L0`: unstretched length (m); `EA`: axial stiffness (N); `c_d`: damping (N s per
+      unit strain rate, >= 0).
+    - `tension_width`: softplus width in force units (N, static, default 0.1).
+    """
+
+    L0: Scalar
+    EA: Scalar
+    c_d: Scalar
+    tension_width: float = eqx.field(static=True)
+
+    def __init__(self, L0, EA, c_d=0.0, *, tension_width: float = 0.1):
+        self.L0 = _positive("ElasticLink.L0", L0)
+        self.EA = _positive("ElasticLink.EA", EA)
+        self.c_d = _nonnegative("ElasticLink.c_d", c_d)
+        self.tension_width = float(tension_width)
+
+    def state_size(self) -> int:
+        return 0
+
+    def state_labels(self, prefix: str) -> tuple[str, ...]:
+        return ()
+
+    def initial_state(self, p_a, p_b, v_a=None, v_b=None):
+        return jnp.zeros(0)
+
+    def evaluate(self, y, ends, length, wind, atmosphere, g):
+        d, dv, dist, e = _link_geometry(ends)
+        L = length.L
+        eps = dist / L - 1.0
+        eps_dot = jnp.dot(e, dv) / L - dist * length.L_dot / L**2
+        T = smooth_tension(self.EA * eps + self.c_d * eps_dot, self.tension_width)
+        zero = jnp.zeros((), d.dtype)
+        return TetherForces(
+            T * e, -T * e, zero, zero, jnp.zeros(0, d.dtype), T, T, e, zero,
+            {"length": dist, "strain": eps},
+        )  # fmt: skip
+
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        return {
+            prefix + "L0": ParamRef(lambda s: get(s).L0, positive=True),
+            prefix + "EA": ParamRef(lambda s: get(s).EA, positive=True),
+            prefix + "c_d": ParamRef(lambda s: get(s).c_d),
+        }
+
+
+class LumpedThread(AbstractTether):
+    """Lumped-mass elastic thread (seed eq 6 discretised; MODEL.md 4a).
+
+    **Arguments:**
+
+    - `L0`: unstretched length (m).
+    - `EA`: axial stiffness (N) (`1 / alpha` of the seed's `f = 1 + alpha T`).
+    - `m_T0`: unstretched linear density (kg/m).
+    - `d`: diameter (m).
+    - `C_N`, `C_f`: normal and tangential drag coefficients.
+    - `c_d`: Kelvin-Voigt damping (N s per unit strain rate).
+    - `n_segments`: N (static, >= 1).
+    - `free_a`, `free_b`: whether an end is free (its node in the state; static).
+    - `tension_width`: softplus width in force units (N, static, default 0.1).
+
+    State: the positions (NED, m) then the velocities (m/s) of the state nodes (the
+    N - 1 interior nodes plus any free end), `6 n` entries.
+    """
+
+    L0: Scalar
+    EA: Scalar
+    m_T0: Scalar
+    d: Scalar
+    C_N: Scalar
+    C_f: Scalar
+    c_d: Scalar
+    n_segments: int = eqx.field(static=True)
+    free_a: bool = eqx.field(static=True)
+    free_b: bool = eqx.field(static=True)
+    tension_width: float = eqx.field(static=True)
+    u_eps: float = eqx.field(static=True)
+
+    def __init__(
+        self, L0, EA, m_T0, d=0.0, C_N=0.0, C_f=0.0, c_d=0.0, *, n_segments: int = 10,
+        free_a: bool = False, free_b: bool = False, tension_width: float = 0.1,
+        u_eps: float = 1e-6,
+    ):  # fmt: skip
+        self.L0 = _positive("LumpedThread.L0", L0)
+        self.EA = _positive("LumpedThread.EA", EA)
+        self.m_T0 = _positive("LumpedThread.m_T0", m_T0)
+        self.d = _nonnegative("LumpedThread.d", d)
+        self.C_N = _nonnegative("LumpedThread.C_N", C_N)
+        self.C_f = _nonnegative("LumpedThread.C_f", C_f)
+        self.c_d = _nonnegative("LumpedThread.c_d", c_d)
+        if int(n_segments) < 1:
+            raise ValueError(f"LumpedThread.n_segments must be >= 1, got {n_segments}")
+        if free_a and free_b:
+            raise ValueError("LumpedThread: at most one end can be free")
+        self.n_segments = int(n_segments)
+        self.free_a, self.free_b = bool(free_a), bool(free_b)
+        self.tension_width = float(tension_width)
+        self.u_eps = float(u_eps)
+
+    @property
+    def n_state_nodes(self) -> int:
+        return self.n_segments - 1 + int(self.free_a) + int(self.free_b)
+
+    def state_size(self) -> int:
+        return 6 * self.n_state_nodes
+
+    def state_labels(self, prefix: str) -> tuple[str, ...]:
+        first = 0 if self.free_a else 1
+        nodes = range(first, first + self.n_state_nodes)
+        pos = [f"{prefix}node{j}.{c} (m)" for j in nodes for c in ("x_N", "y_E", "z_D")]
+        vel = [f"{prefix}node{j}.{c} (m/s)" for j in nodes for c in ("v_N", "v_E", "v_D")]
+        return tuple(pos + vel)
+
+    def initial_state(self, p_a, p_b, v_a=None, v_b=None):
+        p_a, p_b = jnp.asarray(p_a, float), jnp.asarray(p_b, float)
+        v_a = jnp.zeros(3) if v_a is None else jnp.asarray(v_a, float)
+        v_b = jnp.zeros(3) if v_b is None else jnp.asarray(v_b, float)
+        s = jnp.linspace(0.0, 1.0, self.n_segments + 1)[:, None]
+        P = p_a[None, :] * (1.0 - s) + p_b[None, :] * s
+        V = v_a[None, :] * (1.0 - s) + v_b[None, :] * s
+        sl = self._state_slice()
+        return jnp.concatenate([P[sl].reshape(-1), V[sl].reshape(-1)])
+
+    def _state_slice(self) -> slice:
+        return slice(0 if self.free_a else 1, self.n_segments + (1 if self.free_b else 0))
+
+    def nodes(self, y, ends: TetherEnds):
+        """All N + 1 node positions and velocities (NED), ends included."""
+        n = self.n_state_nodes
+        P, V = y[: 3 * n].reshape(n, 3), y[3 * n :].reshape(n, 3)
+        head_p = [] if self.free_a else [ends.p_a[None, :]]
+        head_v = [] if self.free_a else [ends.v_a[None, :]]
+        tail_p = [] if self.free_b else [ends.p_b[None, :]]
+        tail_v = [] if self.free_b else [ends.v_b[None, :]]
+        return (
+            jnp.concatenate([*head_p, P, *tail_p], axis=0),
+            jnp.concatenate([*head_v, V, *tail_v], axis=0),
+        )
+
+    def _segments(self, X, V, length: TetherLength):
+        """Stage 1: segment geometry, strain, smoothed Kelvin-Voigt tension."""
+        N = self.n_segments
+        l0 = length.L / N
+        l0_dot = length.L_dot / N
+        D = X[1:] - X[:-1]
+        dist = _safe_norm(D)
+        e = D / dist[:, None]
+        dist_dot = jnp.sum(e * (V[1:] - V[:-1]), axis=-1)
+        eps = dist / l0 - 1.0
+        eps_dot = dist_dot / l0 - dist * l0_dot / l0**2
+        T = smooth_tension(self.EA * eps + self.c_d * eps_dot, self.tension_width)
+        return l0, D, dist, e, eps, eps_dot, T
+
+    def _drag(self, X, V, dist, e, wind, atmosphere):
+        """Stage 2: cross-flow drag on each segment with the wind at its midpoint."""
+        mid = 0.5 * (X[1:] + X[:-1])
+        h = -mid[:, 2]
+        W = jax.vmap(wind.velocity)(h)
+        rho = jax.vmap(atmosphere.density)(h)
+        u = 0.5 * (V[1:] + V[:-1]) - W
+        u_t = jnp.sum(u * e, axis=-1, keepdims=True) * e
+        u_n = u - u_t
+        k = 0.5 * rho * self.d * dist
+        speed_n = _safe_norm(u_n, eps=self.u_eps)
+        speed_t = _safe_norm(u_t, eps=self.u_eps)
+        F_n = -(k * self.C_N * speed_n)[:, None] * u_n
+        F_t = -(k * jnp.pi * self.C_f * speed_t)[:, None] * u_t
+        return F_n + F_t, W
+
+    def evaluate(self, y, ends, length, wind, atmosphere, g):
+        X, V = self.nodes(y, ends)
+        l0, D, dist, e, eps, eps_dot, T = self._segments(X, V, length)
+        F_drag, W = self._drag(X, V, dist, e, wind, atmosphere)
+        Te = T[:, None] * e
+        half = 0.5 * F_drag
+        zero_row = jnp.zeros((1, 3), X.dtype)
+        # Node forces: segment j pulls node j-1 along +e_j and node j along -e_j.
+        F = jnp.concatenate([Te + half, zero_row]) + jnp.concatenate(
+            [zero_row, -Te + half]
+        )
+        N = self.n_segments
+        w = jnp.ones(N + 1, X.dtype).at[0].set(0.5).at[N].set(0.5)
+        m_nodes = self.m_T0 * l0 * w
+        sl = self._state_slice()
+        grav = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), g])
+        acc = F[sl] / m_nodes[sl][:, None] + grav[None, :]
+        rate = jnp.concatenate([V[sl].reshape(-1), acc.reshape(-1)])
+        m_end = self.m_T0 * l0 * 0.5
+        zero = jnp.zeros((), X.dtype)
+        extra = {"nodes_ned": X, "tension": T, "strain": eps, "strain_rate": eps_dot,
+                 "drag": F_drag, "wind": W}  # fmt: skip
+        return TetherForces(
+            F[0], F[N], jnp.where(self.free_a, zero, m_end),
+            jnp.where(self.free_b, zero, m_end), rate, T[0], T[-1],
+            e[0], zero, extra,
+        )  # fmt: skip
+
+    def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:
+        refs = {}
+        for name in ("L0", "EA", "m_T0", "d", "C_N", "C_f", "c_d"):
+            pos = name in ("L0", "EA", "m_T0")
+            refs[prefix + name] = ParamRef(
+                lambda s, n=name: getattr(get(s), n), positive=pos
+            )
+        return refs

@@ -1,0 +1,491 @@
+"""Rigid bodies joined by tethers: one assembly for every tethered system (MODEL.md 5).
+
+A [`TetheredBodies`][] system is a tuple of rigid bodies ([`Body`][]: mass properties
+about its reference point O, an apparent-mass matrix, an aerodynamic model; the pieces of
+the 6-DOF canopy) and a tuple of tethers ([`Link`][]: any `AbstractTether`, each end at
+a body point [`BodyPoint`][], a ground point with an optional winch
+[`GroundPoint`][], or free [`FreeEnd`][]). The wind-kite system of seed 000, a
+ground-tethered kite, a canopy with its payload on a riser and a bare thread between
+two anchors are configurations of it.
+
+State (flat): for each body, its 13 entries `[x_N, y_E, z_D, q0..q3, u, v, w, p, q, r]`
+(as `CanopyPayload`), then each link's own state (none for an elastic link, the slack
+impulse for a rigid link, the node positions then velocities for a thread).
+
+One evaluation is a pipeline of named stages (MODEL.md 4a):
+
+1. `_body_stage`: per body, attitude, wind, air data, aerodynamic and gravity wrench,
+   Kirchhoff right-hand side and mass matrix `M_RB + Lambda`;
+2. `_end_stage`: positions and velocities of every tether end in NED;
+3. the tethers' `evaluate`: end forces, lumped end masses, their own state rates;
+4. `_load_stage`: end forces become generalised forces `H^T R^T F` on the bodies; a
+   lumped end mass `m` at point P adds `m H^T H` to the mass matrix and
+   `m H^T (g_b - c)` to the right-hand side (`a_P = H nu' + c`);
+5. `_constraint_stage`: the tensions of all rigid links from one linear solve
+   `S T = r` (`S_kj = sum_b s_kb s_jb G_kb M_b^-1 G_jb^T`, SPD), then every body's
+   `nu'`.
+
+Parameter names: a body's names are the canopy's (`mass`, `J_xx`, `lambda_26`,
+`C_x[a1]`, `S`, ...) with the body's prefix (`""` for the main canopy, `"bp."` for the
+braking parachute); a link's are its tether's with the link's prefix (`"tether.EA"`,
+`"tether.m_T0"`, `"tether.reel_speed[3]"`); then the atmosphere's (`rho`), the wind's
+(`wind.speed`) and `g`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ..physics._aero import AbstractCanopyAero, seed_angles, smooth_sideslip
+from ..physics._atmosphere import AbstractAtmosphere, ConstantDensity
+from ..physics._bodies import ApparentMass, MassProperties, kirchhoff_rhs
+from ..physics._frames import (
+    euler321_from_quat,
+    quat_kinematics,
+    quat_to_dcm,
+    seed_angles_from_quat,
+    skew,
+)
+from ..physics._tether import (
+    AbstractReel,
+    AbstractTether,
+    FixedLength,
+    LumpedThread,
+    TetherEnds,
+    TetherLength,
+)
+from ..physics._wind import AbstractWind, NoWind
+from ._base import AbstractSystem, ParamRef
+from ._canopy import G0, STATE_NAMES
+
+__all__ = ["Body", "BodyPoint", "FreeEnd", "GroundPoint", "Link", "TetheredBodies"]
+
+BODY_STATE = 13
+
+
+class Body(eqx.Module):
+    """A rigid body in a fluid: a canopy (with its payload) or a braking parachute.
+
+    **Arguments:**
+
+    - `body`: [`MassProperties`][] about the body's reference point O (its koush).
+    - `apparent_mass`: [`ApparentMass`][] about O.
+    - `aero`: an `AbstractCanopyAero` (centre of pressure `r_D`).
+    - `prefix`: prefix of its parameter and output names (`""`, `"bp."`; static).
+    - `controlled`: whether the system's controls (delta, deltaDelta) act on it
+      (static; other bodies see zero controls).
+    """
+
+    body: MassProperties
+    apparent_mass: ApparentMass
+    aero: AbstractCanopyAero
+    prefix: str = eqx.field(static=True)
+    controlled: bool = eqx.field(static=True)
+
+    def __init__(self, body, apparent_mass, aero, *, prefix: str = "", controlled=True):
+        self.body, self.apparent_mass, self.aero = body, apparent_mass, aero
+        self.prefix = str(prefix)
+        self.controlled = bool(controlled)
+
+
+class BodyPoint(eqx.Module):
+    """A tether end at point `r` (body axes, m, from O) of body number `body`."""
+
+    body: int = eqx.field(static=True)
+    r: Float[Array, " 3"]
+
+    def __init__(self, body: int, r: ArrayLike = (0.0, 0.0, 0.0)):
+        self.body = int(body)
+        self.r = jnp.asarray(r, dtype=float)
+        if self.r.shape != (3,):
+            raise ValueError(f"BodyPoint.r must have 3 entries, got {self.r.shape}")
+
+
+class GroundPoint(eqx.Module):
+    """A tether end fixed at `position` (NED, m), optionally a winch paying out the
+    tether (`reel`: an `AbstractReel`; its payout adds to the tether's `L0`)."""
+
+    position: Float[Array, " 3"]
+    reel: AbstractReel
+
+    def __init__(self, position: ArrayLike, reel: AbstractReel | None = None):
+        self.position = jnp.asarray(position, dtype=float)
+        if self.position.shape != (3,):
+            raise ValueError(
+                f"GroundPoint.position must have 3 entries, got {self.position.shape}"
+            )
+        self.reel = FixedLength() if reel is None else reel
+
+
+class FreeEnd(eqx.Module):
+    """A free tether end (a node of a `LumpedThread` with `free_a`/`free_b`)."""
+
+
+class Link(eqx.Module):
+    """A tether with its two ends and the prefix of its names (`"tether."`)."""
+
+    tether: AbstractTether
+    end_a: BodyPoint | GroundPoint | FreeEnd
+    end_b: BodyPoint | GroundPoint | FreeEnd
+    prefix: str = eqx.field(static=True)
+
+    def __init__(self, tether, end_a, end_b, *, prefix: str = "tether."):
+        for name, end in (("a", end_a), ("b", end_b)):
+            free = isinstance(end, FreeEnd)
+            flag = getattr(tether, f"free_{name}", False)
+            if free != flag:
+                raise ValueError(
+                    f"link {prefix!r}: end {name} is {type(end).__name__} but the "
+                    f"tether's free_{name} is {flag}"
+                )
+        if tether.is_constraint and not any(
+            isinstance(e, BodyPoint) for e in (end_a, end_b)
+        ):
+            raise ValueError(f"link {prefix!r}: a rigid link needs a body at one end")
+        self.tether, self.end_a, self.end_b = tether, end_a, end_b
+        self.prefix = str(prefix)
+
+    def length(self, t) -> TetherLength:
+        """Unstretched length `L0 + payout(t)` of every winch end, with its rates."""
+        L, Ld, Ldd = self.tether.L0, 0.0, 0.0
+        for end in (self.end_a, self.end_b):
+            if isinstance(end, GroundPoint):
+                dl, dld, dldd = end.reel.payout(t)
+                L, Ld, Ldd = L + dl, Ld + dld, Ldd + dldd
+        return TetherLength(
+            L, jnp.asarray(Ld) * jnp.ones_like(L), jnp.asarray(Ldd) * jnp.ones_like(L)
+        )
+
+
+class TetheredBodies(AbstractSystem):
+    """Rigid bodies in a fluid joined by tethers (see the module docstring).
+
+    **Arguments:**
+
+    - `bodies`: sequence of [`Body`][] (may be empty: a bare tether between anchors).
+    - `links`: sequence of [`Link`][].
+    - `atmosphere`, `wind`, `g`: shared environment (defaults: sea-level density,
+      still air, 9.80665).
+    - `k_stab`: quaternion-norm stabilisation gain (1/s, static).
+    """
+
+    bodies: tuple[Body, ...]
+    links: tuple[Link, ...]
+    atmosphere: AbstractAtmosphere
+    wind: AbstractWind
+    g: Float[Array, ""]
+    k_stab: float = eqx.field(static=True)
+
+    def __init__(self, bodies: Sequence[Body], links: Sequence[Link], atmosphere=None,
+                 wind=None, g: ArrayLike = G0, k_stab: float = 1.0):  # fmt: skip
+        self.bodies, self.links = tuple(bodies), tuple(links)
+        prefixes = [b.prefix for b in self.bodies] + [lk.prefix for lk in self.links]
+        if len(set(prefixes)) != len(prefixes):
+            raise ValueError(f"body and link prefixes must be distinct, got {prefixes}")
+        for lk in self.links:
+            for end in (lk.end_a, lk.end_b):
+                if isinstance(end, BodyPoint) and not 0 <= end.body < len(self.bodies):
+                    raise ValueError(
+                        f"link {lk.prefix!r} names body {end.body}; there are "
+                        f"{len(self.bodies)} bodies"
+                    )
+        self.atmosphere = ConstantDensity() if atmosphere is None else atmosphere
+        self.wind = NoWind() if wind is None else wind
+        self.g = jnp.asarray(g, dtype=float)
+        self.k_stab = float(k_stab)
+
+    # ------------------------------------------------------------------ layout
+    def _link_offsets(self) -> list[int]:
+        off, out = BODY_STATE * len(self.bodies), []
+        for lk in self.links:
+            out.append(off)
+            off += lk.tether.state_size()
+        return out
+
+    def state_size(self) -> int:
+        return BODY_STATE * len(self.bodies) + sum(
+            lk.tether.state_size() for lk in self.links
+        )
+
+    def state_names(self) -> tuple[str, ...]:
+        names = [f"{b.prefix}{n}" for b in self.bodies for n in STATE_NAMES]
+        for lk in self.links:
+            names += list(lk.tether.state_labels(lk.prefix))
+        return tuple(names)
+
+    def body_state(self, y, k: int):
+        """The 13 entries of body `k`."""
+        return y[BODY_STATE * k : BODY_STATE * (k + 1)]
+
+    def link_state(self, y, k: int):
+        """The own state of link `k`."""
+        off = self._link_offsets()[k]
+        return y[off : off + self.links[k].tether.state_size()]
+
+    def assemble_state(self, body_states: Sequence[ArrayLike], free_positions=None):
+        """Flat initial state from the body states, every tether straight between its
+        end points (a free end starts at `free_positions[k]`, NED, for link `k`).
+
+        **Arguments:**
+
+        - `body_states`: one 13-entry state per body (see `canopy_initial_state`).
+        - `free_positions`: dict link index -> initial position of its free end.
+
+        **Returns:** the flat state `y0`.
+        """
+        bs = [jnp.asarray(b, dtype=float) for b in body_states]
+        if len(bs) != len(self.bodies) or any(b.shape != (BODY_STATE,) for b in bs):
+            raise ValueError(f"need {len(self.bodies)} body states of 13 entries")
+        y_b = jnp.concatenate(bs) if bs else jnp.zeros(0)
+        kin = [self._point_kinematics(b) for b in bs]
+        parts = [y_b]
+        free_positions = free_positions or {}
+        for k, lk in enumerate(self.links):
+            pa = self._end_state(lk.end_a, kin, free_positions.get(k))
+            pb = self._end_state(lk.end_b, kin, free_positions.get(k))
+            parts.append(lk.tether.initial_state(pa[0], pb[0], pa[1], pb[1]))
+        return jnp.concatenate(parts)
+
+    @staticmethod
+    def _point_kinematics(yb):
+        q = yb[3:7] / jnp.linalg.norm(yb[3:7])
+        return yb[:3], quat_to_dcm(q), yb[7:10], yb[10:13]
+
+    def _end_state(self, end, kin, free_pos):
+        if isinstance(end, BodyPoint):
+            pos, R, v, w = kin[end.body]
+            return pos + R @ end.r, R @ (v + jnp.cross(w, end.r))
+        if isinstance(end, GroundPoint):
+            return end.position, jnp.zeros(3)
+        if free_pos is None:
+            raise ValueError("a free tether end needs its initial position")
+        return jnp.asarray(free_pos, dtype=float), jnp.zeros(3)
+
+    # ------------------------------------------------------------------ stages
+    def _body_stage(self, b: Body, yb, ctrl):
+        pos, q, nu = yb[:3], yb[3:7], yb[7:13]
+        v, w = nu[:3], nu[3:]
+        qn = q / jnp.linalg.norm(q)
+        R = quat_to_dcm(qn)
+        h = -pos[2]
+        W = self.wind.velocity(h)
+        w_b = R.T @ W
+        vel_ned = R @ v
+        w_b_dot = -jnp.cross(w, w_b) + (R.T @ self.wind.gradient(h)) * (-vel_ned[2])
+        rho = self.atmosphere.density(h)
+        c = ctrl if b.controlled else jnp.zeros_like(ctrl)
+        F_a, M_a = b.aero.wrench(v - w_b, w, rho, c[0], c[1])
+        g_b = R.T @ jnp.stack([jnp.zeros_like(self.g), jnp.zeros_like(self.g), self.g])
+        F_g = b.body.mass * g_b
+        tau = jnp.concatenate([F_a + F_g, M_a + jnp.cross(b.body.r_c, F_g)])
+        M_RB, Lam = b.body.matrix(), b.apparent_mass.matrix()
+        rhs = kirchhoff_rhs(M_RB, Lam, nu, w_b, w_b_dot, tau)
+        return dict(pos=pos, qn=qn, R=R, v=v, w=w, nu=nu, h=h, w_b=w_b, vel_ned=vel_ned,
+                    rho=rho, ctrl=c, g_b=g_b, F_a=F_a, M_a=M_a, M=M_RB + Lam, rhs=rhs,
+                    q_dot=quat_kinematics(q, w, self.k_stab))  # fmt: skip
+
+    def _end_stage(self, end, bst):
+        if isinstance(end, BodyPoint):
+            s = bst[end.body]
+            p = s["pos"] + s["R"] @ end.r
+            return p, s["R"] @ (s["v"] + jnp.cross(s["w"], end.r))
+        if isinstance(end, GroundPoint):
+            return end.position, jnp.zeros_like(end.position)
+        z = jnp.zeros(3, self.g.dtype)
+        return z, z
+
+    @staticmethod
+    def _H(r):
+        return jnp.concatenate([jnp.eye(3, dtype=r.dtype), -skew(r)], axis=1)
+
+    def _load_stage(self, bst, forces):
+        M = [s["M"] for s in bst]
+        rhs = [s["rhs"] for s in bst]
+        for lk, f in zip(self.links, forces, strict=True):
+            for end, F, m in ((lk.end_a, f.F_a, f.mass_a), (lk.end_b, f.F_b, f.mass_b)):
+                if not isinstance(end, BodyPoint):
+                    continue
+                k, s = end.body, bst[end.body]
+                H = self._H(end.r)
+                c = jnp.cross(s["w"], s["v"]) + jnp.cross(
+                    s["w"], jnp.cross(s["w"], end.r)
+                )
+                rhs[k] = rhs[k] + H.T @ (s["R"].T @ F + m * (s["g_b"] - c))
+                M[k] = M[k] + m * (H.T @ H)
+        return M, rhs
+
+    def _constraint_stage(self, bst, forces, M, rhs):
+        rigid = [i for i, lk in enumerate(self.links) if lk.tether.is_constraint]
+        nb, nr = len(self.bodies), len(rigid)
+        dtype = self.g.dtype
+        Gt = [jnp.zeros((6, nr), dtype) for _ in range(nb)]
+        cterm = jnp.zeros(nr, dtype)
+        for j, i in enumerate(rigid):
+            lk, f = self.links[i], forces[i]
+            for end, sign in ((lk.end_a, -1.0), (lk.end_b, 1.0)):
+                if not isinstance(end, BodyPoint):
+                    continue
+                k, s = end.body, bst[end.body]
+                b_k = s["R"].T @ f.e
+                c = jnp.cross(s["w"], s["v"]) + jnp.cross(
+                    s["w"], jnp.cross(s["w"], end.r)
+                )
+                Gt[k] = Gt[k].at[:, j].add(sign * (self._H(end.r).T @ b_k))
+                cterm = cterm.at[j].add(sign * jnp.dot(b_k, c))
+        sol = [jnp.linalg.solve(M[k], jnp.concatenate([rhs[k][:, None], Gt[k]], axis=1))
+               for k in range(nb)]  # fmt: skip
+        if nr == 0:
+            return [x[:, 0] for x in sol], jnp.zeros(0, dtype)
+        S = sum(Gt[k].T @ sol[k][:, 1:] for k in range(nb))
+        r = sum(Gt[k].T @ sol[k][:, 0] for k in range(nb)) + cterm
+        r = r - jnp.stack([forces[i].constraint_rhs for i in rigid])
+        T = jnp.linalg.solve(S, r)
+        return [sol[k][:, 0] - sol[k][:, 1:] @ T for k in range(nb)], T
+
+    def _controls(self, t, controls):
+        if controls is None:
+            return jnp.zeros(2, self.g.dtype)
+        return jnp.asarray(controls(t), self.g.dtype)
+
+    def _evaluate(self, t, y, controls):
+        ctrl = self._controls(t, controls)
+        bst = [self._body_stage(b, self.body_state(y, k), ctrl)
+               for k, b in enumerate(self.bodies)]  # fmt: skip
+        forces, lengths = [], []
+        for k, lk in enumerate(self.links):
+            pa, va = self._end_stage(lk.end_a, bst)
+            pb, vb = self._end_stage(lk.end_b, bst)
+            length = lk.length(t)
+            lengths.append(length)
+            ends = TetherEnds(pa, va, pb, vb)
+            forces.append(
+                lk.tether.evaluate(
+                    self.link_state(y, k),
+                    ends,
+                    length,
+                    self.wind,
+                    self.atmosphere,
+                    self.g,
+                )
+            )
+        M, rhs = self._load_stage(bst, forces)
+        nu_dot, T_rigid = self._constraint_stage(bst, forces, M, rhs)
+        return bst, forces, lengths, nu_dot, T_rigid
+
+    # --------------------------------------------------------- AbstractSystem
+    def vector_field(self, t, y, controls):
+        bst, forces, _, nu_dot, T_rigid = self._evaluate(t, y, controls)
+        parts = []
+        for s, nd in zip(bst, nu_dot, strict=True):
+            parts += [s["vel_ned"], s["q_dot"], nd]
+        j = 0
+        for lk, f in zip(self.links, forces, strict=True):
+            if lk.tether.is_constraint:
+                parts.append(jnp.maximum(-T_rigid[j], 0.0)[None])
+                j += 1
+            else:
+                parts.append(f.rate)
+        return jnp.concatenate(parts) if parts else jnp.zeros(0, y.dtype)
+
+    def outputs(self, t, y, controls) -> dict[str, Array]:
+        """Derived outputs at one instant.
+
+        **Returns:** per body (names with the body's prefix): `position_ned`,
+        `altitude`, `velocity_ned`, `v_body`, `omega_body`, `quat`, `euler321`,
+        `seed_angles` (theta, gamma, phi), `alpha1`, `beta1` (the seed's flow angles at
+        the centre of pressure; for the braking parachute `bp.alpha1` is the seed's
+        alpha_3), `sideslip`, `airspeed`, `accel_body`, `specific_force_body`,
+        `omega_dot_body`, `aero_force_body`; per link (with its prefix):
+        `tension_a`, `tension_b` (N, at each end), `end_a_ned`, `end_b_ned`,
+        `length` (unstretched, m); a rigid link adds `slack` (the solved tension is
+        negative) and `slack_impulse`; a thread adds `nodes_ned` (N + 1, 3) and
+        `tension` per segment. Also `delta`, `delta_delta`.
+        """
+        bst, forces, lengths, nu_dot, T_rigid = self._evaluate(t, y, controls)
+        out: dict[str, Array] = {}
+        for b, s, nd in zip(self.bodies, bst, nu_dot, strict=True):
+            out.update(self._body_outputs(b, s, nd))
+        j = 0
+        for k, (lk, f, ln) in enumerate(zip(self.links, forces, lengths, strict=True)):
+            p = lk.prefix
+            pa, _ = self._end_stage(lk.end_a, bst)
+            pb, _ = self._end_stage(lk.end_b, bst)
+            ys = self.link_state(y, k)
+            if isinstance(lk.tether, LumpedThread):
+                X, _ = lk.tether.nodes(ys, TetherEnds(pa, pa, pb, pb))
+                pa, pb = X[0], X[-1]
+                out[p + "nodes_ned"] = X
+                out[p + "tension"] = f.extra["tension"]
+            out[p + "end_a_ned"], out[p + "end_b_ned"] = pa, pb
+            out[p + "length"] = ln.L
+            if lk.tether.is_constraint:
+                out[p + "tension_a"] = out[p + "tension_b"] = T_rigid[j]
+                out[p + "slack"] = T_rigid[j] < 0
+                out[p + "slack_impulse"] = ys[0]
+                j += 1
+            else:
+                out[p + "tension_a"], out[p + "tension_b"] = f.tension_a, f.tension_b
+        ctrl = self._controls(t, controls)
+        out["delta"], out["delta_delta"] = ctrl[0], ctrl[1]
+        return out
+
+    @staticmethod
+    def _body_outputs(b: Body, s, nd):
+        p, w, v = b.prefix, s["w"], s["v"]
+        v_D = v - s["w_b"] + jnp.cross(w, b.aero.r_D)
+        alpha1, beta1 = seed_angles(v_D)
+        accel = nd[:3] + jnp.cross(w, v)
+        qn = s["qn"]
+        return {
+            p + "position_ned": s["pos"], p + "altitude": s["h"],
+            p + "velocity_ned": s["vel_ned"], p + "v_body": v, p + "omega_body": w,
+            p + "quat": qn, p + "euler321": jnp.stack(euler321_from_quat(qn)),
+            p + "seed_angles": jnp.stack(seed_angles_from_quat(qn)),
+            p + "alpha1": alpha1, p + "beta1": beta1,
+            p + "sideslip": smooth_sideslip(v_D),
+            p + "airspeed": jnp.linalg.norm(v_D), p + "accel_body": accel,
+            p + "specific_force_body": accel - s["g_b"], p + "omega_dot_body": nd[3:],
+            p + "aero_force_body": s["F_a"],
+        }  # fmt: skip
+
+    def termination_height(self, t, y):
+        if not self.bodies:
+            return None
+        return jnp.min(
+            jnp.stack([-y[BODY_STATE * k + 2] for k in range(len(self.bodies))])
+        )
+
+    def parameter_refs(self) -> dict[str, ParamRef]:
+        refs: dict[str, ParamRef] = {}
+        for k, b in enumerate(self.bodies):
+
+            def get(s, k=k):
+                return s.bodies[k]
+
+            p = b.prefix
+            for n, r in b.body.parameter_refs(lambda s, get=get: get(s).body).items():
+                refs[p + n] = r
+            for n, r in b.apparent_mass.parameter_refs(
+                lambda s, get=get: get(s).apparent_mass
+            ).items():
+                refs[p + n] = r
+            refs.update(b.aero.parameter_refs(lambda s, get=get: get(s).aero, prefix=p))
+        for k, lk in enumerate(self.links):
+            refs.update(
+                lk.tether.parameter_refs(lambda s, k=k: s.links[k].tether, lk.prefix)
+            )
+            for name, end in (("end_a", lk.end_a), ("end_b", lk.end_b)):
+                if isinstance(end, GroundPoint):
+
+                    def reel(s, k=k, name=name):
+                        return getattr(s.links[k], name).reel
+
+                    refs.update(end.reel.parameter_refs(reel, lk.prefix))
+        refs.update(self.atmosphere.parameter_refs(lambda s: s.atmosphere, prefix=""))
+        refs.update(self.wind.parameter_refs(lambda s: s.wind, prefix="wind."))
+        refs["g"] = ParamRef(lambda s: s.g)
+        return refs
