@@ -200,4 +200,28 @@ from .identify._uncertainty import (
     coloured_middle,
 )
 
+# --- tethers and tethered multi-body systems (issue 9) ---
+# isort: split
+from .physics._tether import (
+    AbstractReel,
+    AbstractTether,
+    ElasticLink,
+    FixedLength,
+    LumpedThread,
+    ReelSchedule,
+    RigidLink,
+    TetherEnds,
+    TetherForces,
+    TetherLength,
+    smooth_tension,
+)
+from .systems._multibody import (
+    Body,
+    BodyPoint,
+    FreeEnd,
+    GroundPoint,
+    Link,
+    TetheredBodies,
+)
+
 __version__ = "0.1.0"

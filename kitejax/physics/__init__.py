@@ -69,3 +69,15 @@ from ._wind import NoWind as NoWind
 from ._wind import PowerLawWind as PowerLawWind
 from ._wind import TabulatedWind as TabulatedWind
 from ._wind import wind_vector as wind_vector
+# tethers (issue 9)
+from ._tether import AbstractReel as AbstractReel
+from ._tether import AbstractTether as AbstractTether
+from ._tether import ElasticLink as ElasticLink
+from ._tether import FixedLength as FixedLength
+from ._tether import LumpedThread as LumpedThread
+from ._tether import ReelSchedule as ReelSchedule
+from ._tether import RigidLink as RigidLink
+from ._tether import TetherEnds as TetherEnds
+from ._tether import TetherForces as TetherForces
+from ._tether import TetherLength as TetherLength
+from ._tether import smooth_tension as smooth_tension

@@ -27,3 +27,10 @@ from ._planar_stability import (
 )
 from ._planar_stability import speed_mode as speed_mode
 from ._planar_stability import stability_summary as stability_summary
+# tethered multi-body systems (issue 9)
+from ._multibody import Body as Body
+from ._multibody import BodyPoint as BodyPoint
+from ._multibody import FreeEnd as FreeEnd
+from ._multibody import GroundPoint as GroundPoint
+from ._multibody import Link as Link
+from ._multibody import TetheredBodies as TetheredBodies
