@@ -62,13 +62,7 @@ from ._payload import compose_mass_properties as compose_mass_properties
 from ._payload import point_mass as point_mass
 from ._payload import point_mass_inertia as point_mass_inertia
 from ._payload import rigid_payload as rigid_payload
-from ._wind import AbstractWind as AbstractWind
-from ._wind import ConstantWind as ConstantWind
-from ._wind import LogWind as LogWind
-from ._wind import NoWind as NoWind
-from ._wind import PowerLawWind as PowerLawWind
-from ._wind import TabulatedWind as TabulatedWind
-from ._wind import wind_vector as wind_vector
+
 # tethers (issue 9)
 from ._tether import AbstractReel as AbstractReel
 from ._tether import AbstractTether as AbstractTether
@@ -81,3 +75,10 @@ from ._tether import TetherEnds as TetherEnds
 from ._tether import TetherForces as TetherForces
 from ._tether import TetherLength as TetherLength
 from ._tether import smooth_tension as smooth_tension
+from ._wind import AbstractWind as AbstractWind
+from ._wind import ConstantWind as ConstantWind
+from ._wind import LogWind as LogWind
+from ._wind import NoWind as NoWind
+from ._wind import PowerLawWind as PowerLawWind
+from ._wind import TabulatedWind as TabulatedWind
+from ._wind import wind_vector as wind_vector

@@ -8,6 +8,14 @@ from ._base import AbstractSystem as AbstractSystem
 from ._base import ParamRef as ParamRef
 from ._canopy import CanopyPayload as CanopyPayload
 from ._canopy import canopy_initial_state as canopy_initial_state
+
+# tethered multi-body systems (issue 9)
+from ._multibody import Body as Body
+from ._multibody import BodyPoint as BodyPoint
+from ._multibody import FreeEnd as FreeEnd
+from ._multibody import GroundPoint as GroundPoint
+from ._multibody import Link as Link
+from ._multibody import TetheredBodies as TetheredBodies
 from ._planar import PLANAR_PARAMETER_NAMES as PLANAR_PARAMETER_NAMES
 from ._planar import PlanarParachuteLoad as PlanarParachuteLoad
 from ._planar_stability import Equilibrium as Equilibrium
@@ -27,10 +35,3 @@ from ._planar_stability import (
 )
 from ._planar_stability import speed_mode as speed_mode
 from ._planar_stability import stability_summary as stability_summary
-# tethered multi-body systems (issue 9)
-from ._multibody import Body as Body
-from ._multibody import BodyPoint as BodyPoint
-from ._multibody import FreeEnd as FreeEnd
-from ._multibody import GroundPoint as GroundPoint
-from ._multibody import Link as Link
-from ._multibody import TetheredBodies as TetheredBodies
