@@ -18,6 +18,9 @@ __all__ = ["SYSTEM_KINDS", "load_system", "system_kind"]
 SYSTEM_KINDS: dict[str, str] = {
     "planar-parachute-load": "kitejax.config._planar_io:from_toml",
     "canopy-payload": "kitejax.config._canopy_io:from_toml",
+    # tethered multi-body kinds (issue 9)
+    "wind-kite": "kitejax.config._tethered_io:from_toml",
+    "canopy-riser-payload": "kitejax.config._tethered_io:from_toml",
 }
 
 

@@ -1,0 +1,262 @@
+"""System files of the tethered kinds: `wind-kite`, `canopy-riser-payload`.
+
+Both are configurations of [`TetheredBodies`][]. The main canopy's tables are those of
+the `canopy-payload` kind under `main.` (`[main.canopy]`, `[main.payload]`,
+`[main.apparent_mass]`, `[main.aero]`, validated by the same code), its parameter
+names have no prefix; `[atmosphere]`, `[wind]`, `[controls]`, `[simulate]` are as for
+`canopy-payload`. Every key is checked; errors name file:line, key and value.
+
+```toml
+[system]
+kind = "wind-kite"              # or "canopy-riser-payload"
+name = "..."; g = 9.80665
+
+[main.canopy] / [main.payload] / [main.apparent_mass] / [main.aero]   # as canopy-payload
+
+[brake]                         # wind-kite: the braking parachute (axisymmetric)
+mass = 2.0                      # kg
+l_3 = 1.5                       # koush -> centre of mass = centre of pressure (m)
+J_x = 0.2; J_3 = 1.0            # axial and transverse inertia about its cm (kg m^2)
+[brake.apparent_mass]           # about its koush: preset "axisymmetric" | "none" | ...
+[brake.aero]                    # model "axisymmetric": S, C_T = [...], C_N, C_m
+                                # (centre of pressure forced to (-l_3, 0, 0))
+
+[payload]                       # canopy-riser-payload: the payload body
+mass = 100.0; inertia_cm = [Jxx, Jyy, Jzz, Jxy, Jxz, Jyz]
+l_cm = 0.4                      # riser attachment -> payload cm along its axis (m)
+S = 0.5; C_D = 1.0              # drag area of the payload
+
+[tether]                        # the tether (wind-kite) or the riser (canopy-riser-payload)
+model = "rigid" | "elastic" | "thread"
+length = 30.0                   # unstretched (m)
+EA = 2e5; c_d = 200.0           # elastic, thread (N; N s)
+m_T0 = 0.05; d = 0.006; C_N = 1.1; C_f = 0.01; n_segments = 10   # thread
+tension_width = 0.1             # softplus width (N), elastic and thread
+baumgarte_omega = 20.0          # rigid
+
+[initial]                       # the main canopy as in canopy-payload, plus
+direction_ned = [0, 0, 1]       # unit direction main koush -> other end (default down)
+other_seed_angles_deg = [0, 0, 0]   # attitude of the second body (default the main's)
+```
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._toml import ConfigError, TomlDoc
+from ..physics._aero import AxisymmetricAero
+from ..physics._bodies import ApparentMass, MassProperties
+from ..physics._payload import shift_inertia_to_point
+from ..physics._tether import ElasticLink, LumpedThread, RigidLink
+from ..systems._canopy import G0, canopy_initial_state
+from ..systems._multibody import Body, BodyPoint, Link, TetheredBodies
+from . import _canopy_io as cio
+
+__all__ = ["TetheredCase", "from_toml", "load_case"]
+
+KINDS = ("wind-kite", "canopy-riser-payload")
+_TOP = {
+    "wind-kite": {"system", "main", "brake", "tether", "atmosphere", "wind", "initial",
+                  "controls", "simulate", "fit"},
+    "canopy-riser-payload": {"system", "main", "payload", "tether", "atmosphere", "wind",
+                             "initial", "controls", "simulate", "fit"},
+}  # fmt: skip
+
+
+class _Nested:
+    """A view of a TomlDoc whose tables live under `prefix` (`"main."`), so that the
+    canopy-payload table readers validate `[main.canopy]` etc. with the right names."""
+
+    def __init__(self, doc: TomlDoc, prefix: str):
+        self._doc, self._prefix = doc, prefix
+
+    def section(self, name, *, required=True):
+        return self._doc.section(self._prefix + name, required=required)
+
+    def error(self, message, table=None, key=None):
+        return self._doc.error(
+            message, None if table is None else self._prefix + table, key
+        )
+
+
+def _check_top(doc: TomlDoc, kind: str) -> None:
+    for k in doc.data:
+        if k not in _TOP[kind]:
+            raise doc.error(
+                f"unknown top-level table or key '{k}' for kind {kind}; allowed: "
+                f"{sorted(_TOP[kind])}",
+                None,
+                k,
+            )
+    main = doc.section("main")
+    for k in main.keys():
+        if k not in {"canopy", "payload", "apparent_mass", "aero"}:
+            raise main.error(f"unknown table [main.{k}]; allowed: canopy, payload, "
+                             "apparent_mass, aero", k)  # fmt: skip
+
+
+def _main_body(doc: TomlDoc) -> Body:
+    view = _Nested(doc, "main.")
+    body = cio._mass_properties(view)
+    lam = cio._apparent_mass(view)
+    aero = cio._aero(view)
+    return Body(body, lam, aero, prefix="", controlled=True)
+
+
+def _brake_body(doc: TomlDoc) -> Body:
+    sec = doc.section("brake")
+    m = sec.get_float("mass", positive=True)
+    l3 = sec.get_float("l_3", nonnegative=True)
+    jx = sec.get_float("J_x", positive=True)
+    j3 = sec.get_float("J_3", positive=True)
+    for k in list(sec.keys()):
+        if k not in {"mass", "l_3", "J_x", "J_3", "apparent_mass", "aero"}:
+            raise sec.error(f"unknown key '{k}' in [brake]", k)
+    r_c = jnp.array([-l3, 0.0, 0.0])
+    inertia = shift_inertia_to_point(m, jnp.array([jx, j3, j3, 0.0, 0.0, 0.0]), r_c)
+    body = cio._wrap(sec, "mass", MassProperties, m, r_c, inertia)
+    view = _Nested(doc, "brake.")
+    lam = cio._apparent_mass(view)
+    asec = doc.section("brake.aero")
+    model = asec.get_str("model", choices={"axisymmetric"})
+    del model
+    S = asec.get_float("S", positive=True)
+    L = asec.get_float("L", None, positive=True)
+    C_T = asec.get_floats("C_T")
+    C_N = asec.get_floats("C_N", [])
+    C_m = asec.get_floats("C_m", [])
+    if not C_T:
+        raise asec.error("C_T needs at least the constant term", "C_T")
+    asec.finish()
+    aero = cio._wrap(asec, None, AxisymmetricAero, S, C_T, C_N, C_m, L=L,
+                     r_D=[-l3, 0.0, 0.0])  # fmt: skip
+    return Body(body, lam, aero, prefix="bp.", controlled=False)
+
+
+def _payload_body(doc: TomlDoc) -> tuple[Body, float]:
+    sec = doc.section("payload")
+    m = sec.get_float("mass", positive=True)
+    icm = sec.get_floats("inertia_cm", length=6)
+    if any(v <= 0 for v in icm[:3]):
+        raise sec.error(f"principal moments must be > 0, got {icm[:3]}", "inertia_cm")
+    l_cm = sec.get_float("l_cm", 0.0, nonnegative=True)
+    S = sec.get_float("S", positive=True)
+    C_D = sec.get_float("C_D", nonnegative=True)
+    sec.finish()
+    r_c = jnp.array([l_cm, 0.0, 0.0])
+    inertia = shift_inertia_to_point(m, jnp.asarray(icm), r_c)
+    body = cio._wrap(sec, "inertia_cm", MassProperties, m, r_c, inertia)
+    aero = AxisymmetricAero.plain_drag(S, C_D, r_D=[l_cm, 0.0, 0.0])
+    return Body(
+        body, ApparentMass.zeros(), aero, prefix="payload.", controlled=False
+    ), l_cm
+
+
+def _tether(doc: TomlDoc):
+    """The tether. Every key is validated whatever the model, and the model uses the
+    ones it needs (so one line switches between rigid, elastic and thread)."""
+    sec = doc.section("tether")
+    model = sec.get_str("model", choices={"rigid", "elastic", "thread"})
+    L = sec.get_float("length", positive=True)
+    need = {"elastic": {"EA"}, "thread": {"EA", "m_T0"}}.get(model, set())
+    for key in sorted(need):
+        if key not in sec:
+            raise sec.error(f"missing required key '{key}' for model '{model}'")
+    EA = sec.get_float("EA", 1.0, positive=True)
+    c_d = sec.get_float("c_d", 0.0, nonnegative=True)
+    width = sec.get_float("tension_width", 0.1, positive=True)
+    w = sec.get_float("baumgarte_omega", 20.0, positive=True)
+    m_T0 = sec.get_float("m_T0", 1.0, positive=True)
+    d = sec.get_float("d", 0.0, nonnegative=True)
+    C_N = sec.get_float("C_N", 0.0, nonnegative=True)
+    C_f = sec.get_float("C_f", 0.0, nonnegative=True)
+    n = sec.get_int("n_segments", 10, minimum=1)
+    sec.finish()
+    if model == "rigid":
+        return cio._wrap(sec, None, RigidLink, L, baumgarte_omega=w)
+    if model == "elastic":
+        return cio._wrap(sec, None, ElasticLink, L, EA, c_d, tension_width=width)
+    return cio._wrap(sec, None, LumpedThread, L, EA, m_T0, d, C_N, C_f, c_d,
+                     n_segments=n, tension_width=width)  # fmt: skip
+
+
+class TetheredCase:
+    """Everything a tethered system file defines: `system`, `y0`, `controls`, `t1`,
+    `n_save`, `rtol`, `atol`, `max_steps`, `name`, `kind`."""
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def _initial(doc: TomlDoc, system: TetheredBodies, L: float, other_r):
+    ini = doc.section("initial")
+    direction = np.asarray(ini.get_floats("direction_ned", [0.0, 0.0, 1.0], length=3))
+    if not np.linalg.norm(direction) > 0:
+        raise ini.error(f"direction_ned must be nonzero, got {direction.tolist()}",
+                        "direction_ned")  # fmt: skip
+    direction = direction / np.linalg.norm(direction)
+    other = ini.get_floats("other_seed_angles_deg", None, length=3)
+    y_main, kw = cio._state(ini)
+    ini.finish()
+    from ..physics._frames import quat_from_seed_angles, quat_to_dcm
+
+    angles = kw.get("seed_angles") if other is None else np.deg2rad(other)
+    if angles is None:
+        angles = np.zeros(3)
+    R2 = quat_to_dcm(quat_from_seed_angles(*[jnp.asarray(a) for a in angles]))
+    p_other = np.asarray(y_main[:3]) + L * direction - np.asarray(R2 @ other_r)
+    vel = np.asarray(
+        quat_to_dcm(y_main[3:7] / jnp.linalg.norm(y_main[3:7])) @ y_main[7:10]
+    )
+    y_other = canopy_initial_state(p_other, seed_angles=angles, velocity_ned=vel)
+    return system.assemble_state([y_main, y_other])
+
+
+def load_case(doc: TomlDoc) -> TetheredCase:
+    """Parse a tethered system file completely (system, initial state, controls,
+    simulation options)."""
+    top = doc.section("system")
+    kind = top.get_str("kind", choices=set(KINDS))
+    _check_top(doc, kind)
+    name = top.get_str("name", kind.replace("-", "_"))
+    g = top.get_float("g", G0, nonnegative=True)
+    top.finish()
+    main = _main_body(doc)
+    if kind == "wind-kite":
+        other = _brake_body(doc)
+        other_r = jnp.zeros(3)
+        prefix = "tether."
+    else:
+        other, _ = _payload_body(doc)
+        other_r = jnp.zeros(3)
+        prefix = "riser."
+    tether = _tether(doc)
+    link = Link(tether, BodyPoint(0), BodyPoint(1), prefix=prefix)
+    system = cio._wrap(doc.section("tether"), None, TetheredBodies, [main, other], [link],
+                       cio._atmosphere(doc), cio._wind(doc), g)  # fmt: skip
+    y0 = _initial(doc, system, float(tether.L0), other_r)
+    controls = cio._controls(doc)
+    sim = doc.section("simulate", required=False)
+    opts = dict(
+        t1=sim.get_float("t1", 60.0, positive=True),
+        n_save=sim.get_int("n_save", 601, minimum=2),
+        rtol=sim.get_float("rtol", 1e-7, positive=True),
+        atol=sim.get_float("atol", 1e-9, positive=True),
+        max_steps=sim.get_int("max_steps", 200_000, minimum=1),
+    )
+    sim.finish()
+    return TetheredCase(
+        system=system, y0=y0, controls=controls, name=name, kind=kind, **opts
+    )
+
+
+def from_toml(doc: TomlDoc) -> TetheredBodies:
+    """Load a `wind-kite` or `canopy-riser-payload` system file (registered in
+    `SYSTEM_KINDS`). The whole file is validated; a bad file fails with a
+    [`ConfigError`][] naming file:line, key and value."""
+    try:
+        return load_case(doc).system
+    except ConfigError:
+        raise
