@@ -26,7 +26,7 @@ mass = 100.0; inertia_cm = [Jxx, Jyy, Jzz, Jxy, Jxz, Jyz]
 l_cm = 0.4                      # riser attachment -> payload cm along its axis (m)
 S = 0.5; C_D = 1.0              # drag area of the payload
 
-[tether]                        # the tether (wind-kite) or the riser (canopy-riser-payload)
+[tether]                        # the tether (wind-kite) or riser (canopy-riser-payload)
 model = "rigid" | "elastic" | "thread"
 length = 30.0                   # unstretched (m)
 EA = 2e5; c_d = 200.0           # elastic, thread (N; N s)
