@@ -222,6 +222,7 @@ from .systems._multibody import (
     GroundPoint,
     Link,
     TetheredBodies,
+    euler321_along,
 )
 
 __version__ = "0.1.0"

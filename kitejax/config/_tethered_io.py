@@ -36,7 +36,9 @@ baumgarte_omega = 20.0          # rigid
 
 [initial]                       # the main canopy as in canopy-payload, plus
 direction_ned = [0, 0, 1]       # unit direction main koush -> other end (default down)
-other_seed_angles_deg = [0, 0, 0]   # attitude of the second body (default the main's)
+other_seed_angles_deg = [0, 0, 0]   # attitude of the second body (default: a trailing
+                                    # brake's x axis at the main koush, a payload's
+                                    # along direction_ned)
 ```
 """
 
@@ -51,7 +53,8 @@ from ..physics._bodies import ApparentMass, MassProperties
 from ..physics._payload import shift_inertia_to_point
 from ..physics._tether import ElasticLink, LumpedThread, RigidLink
 from ..systems._canopy import G0, canopy_initial_state
-from ..systems._multibody import Body, BodyPoint, Link, TetheredBodies
+from ..physics._frames import quat_to_dcm
+from ..systems._multibody import Body, BodyPoint, Link, TetheredBodies, euler321_along
 from . import _canopy_io as cio
 
 __all__ = ["TetheredCase", "from_toml", "load_case"]
@@ -190,7 +193,7 @@ class TetheredCase:
         self.__dict__.update(kw)
 
 
-def _initial(doc: TomlDoc, system: TetheredBodies, L: float, other_r):
+def _initial(doc: TomlDoc, system: TetheredBodies, L: float, trailing: bool):
     ini = doc.section("initial")
     direction = np.asarray(ini.get_floats("direction_ned", [0.0, 0.0, 1.0], length=3))
     if not np.linalg.norm(direction) > 0:
@@ -198,19 +201,19 @@ def _initial(doc: TomlDoc, system: TetheredBodies, L: float, other_r):
                         "direction_ned")  # fmt: skip
     direction = direction / np.linalg.norm(direction)
     other = ini.get_floats("other_seed_angles_deg", None, length=3)
-    y_main, kw = cio._state(ini)
+    y_main, _ = cio._state(ini)
     ini.finish()
-    from ..physics._frames import quat_from_seed_angles, quat_to_dcm
-
-    angles = kw.get("seed_angles") if other is None else np.deg2rad(other)
-    if angles is None:
-        angles = np.zeros(3)
-    R2 = quat_to_dcm(quat_from_seed_angles(*[jnp.asarray(a) for a in angles]))
-    p_other = np.asarray(y_main[:3]) + L * direction - np.asarray(R2 @ other_r)
-    vel = np.asarray(
-        quat_to_dcm(y_main[3:7] / jnp.linalg.norm(y_main[3:7])) @ y_main[7:10]
-    )
-    y_other = canopy_initial_state(p_other, seed_angles=angles, velocity_ned=vel)
+    vel = quat_to_dcm(y_main[3:7] / jnp.linalg.norm(y_main[3:7])) @ y_main[7:10]
+    p_other = y_main[:3] + L * jnp.asarray(direction)
+    if other is not None:
+        y_other = canopy_initial_state(p_other, seed_angles=np.deg2rad(other),
+                                       velocity_ned=vel)  # fmt: skip
+    else:
+        # a trailing braking parachute points its x axis (canopy -> koush) at the main
+        # koush; a hanging payload points it away from the canopy
+        axis = -direction if trailing else direction
+        y_other = canopy_initial_state(p_other, euler321=euler321_along(axis),
+                                       velocity_ned=vel)  # fmt: skip
     return system.assemble_state([y_main, y_other])
 
 
@@ -226,17 +229,15 @@ def load_case(doc: TomlDoc) -> TetheredCase:
     main = _main_body(doc)
     if kind == "wind-kite":
         other = _brake_body(doc)
-        other_r = jnp.zeros(3)
         prefix = "tether."
     else:
         other, _ = _payload_body(doc)
-        other_r = jnp.zeros(3)
         prefix = "riser."
     tether = _tether(doc)
     link = Link(tether, BodyPoint(0), BodyPoint(1), prefix=prefix)
     system = cio._wrap(doc.section("tether"), None, TetheredBodies, [main, other], [link],
                        cio._atmosphere(doc), cio._wind(doc), g)  # fmt: skip
-    y0 = _initial(doc, system, float(tether.L0), other_r)
+    y0 = _initial(doc, system, float(tether.L0), kind == "wind-kite")
     controls = cio._controls(doc)
     sim = doc.section("simulate", required=False)
     opts = dict(

@@ -44,6 +44,7 @@ from ..physics._aero import AbstractCanopyAero, seed_angles, smooth_sideslip
 from ..physics._atmosphere import AbstractAtmosphere, ConstantDensity
 from ..physics._bodies import ApparentMass, MassProperties, kirchhoff_rhs
 from ..physics._frames import (
+    dcm_to_euler321,
     euler321_from_quat,
     quat_kinematics,
     quat_to_dcm,
@@ -62,9 +63,39 @@ from ..physics._wind import AbstractWind, NoWind
 from ._base import AbstractSystem, ParamRef
 from ._canopy import G0, STATE_NAMES
 
-__all__ = ["Body", "BodyPoint", "FreeEnd", "GroundPoint", "Link", "TetheredBodies"]
+__all__ = [
+    "Body",
+    "BodyPoint",
+    "FreeEnd",
+    "GroundPoint",
+    "Link",
+    "TetheredBodies",
+    "euler321_along",
+]
 
 BODY_STATE = 13
+
+
+def euler321_along(direction_ned: ArrayLike, up_hint: ArrayLike = (0.0, 0.0, -1.0)):
+    """3-2-1 Euler angles `(yaw, pitch, roll)` (rad) of body axes whose x axis points
+    along `direction_ned`, with y in the plane of x and `up_hint` (a trailing braking
+    parachute: x towards the main koush, i.e. along minus the tether direction).
+
+    **Arguments:**
+
+    - `direction_ned`: the wanted body x axis in NED (any length > 0).
+    - `up_hint`: a vector not parallel to it (default up).
+
+    **Returns:** `jnp.array([yaw, pitch, roll])` for `canopy_initial_state(euler321=...)`.
+    """
+    x = jnp.asarray(direction_ned, dtype=float)
+    x = x / jnp.linalg.norm(x)
+    hint = jnp.asarray(up_hint, dtype=float)
+    alt = jnp.array([1.0, 0.0, 0.0]) if abs(float(jnp.dot(x, hint))) > 0.99 else hint
+    y = alt - jnp.dot(alt, x) * x
+    y = y / jnp.linalg.norm(y)
+    R = jnp.stack([x, y, jnp.cross(x, y)], axis=1)  # columns: body axes in NED
+    return jnp.stack(dcm_to_euler321(R))
 
 
 class Body(eqx.Module):

@@ -158,8 +158,9 @@ def test_towed_thread_settles_at_critical_angle():
     U, rho, d, C_N, m_T0, N, L = 10.0, 1.225, 0.004, 1.2, 0.02, 6, 30.0
     kappa = 0.5 * rho * d * C_N * U**2 / (m_T0 * G)
     cos_c = (-1 + np.sqrt(1 + 4 * kappa**2)) / (2 * kappa)
-    th = kj.LumpedThread(L, 1e8, m_T0, d, C_N, 0.0, n_segments=N, free_b=True,
-                         tension_width=1e-6)  # fmt: skip
+    th = kj.LumpedThread(
+        L, 1e8, m_T0, d, C_N, 0.0, n_segments=N, free_b=True, tension_width=1e-6
+    )
     wind = kj.ConstantWind(U, 180.0)  # from the south: blows towards +x (north)
     anchor = jnp.array([0.0, 0.0, -200.0])
     system = kj.TetheredBodies(
@@ -271,8 +272,9 @@ def _thrown(tether):
         [_point_body(1.0, "m.")],
         [kj.Link(tether, kj.GroundPoint([0, 0, -100.0]), kj.BodyPoint(0))],
     )
-    b = kj.canopy_initial_state([0.0, 0.0, -100 - L], seed_angles=[0, 0, 0],
-                                velocity_ned=[1.0, 0.0, 0.0])  # fmt: skip
+    b = kj.canopy_initial_state(
+        [0.0, 0.0, -100 - L], seed_angles=[0, 0, 0], velocity_ned=[1.0, 0.0, 0.0]
+    )
     ts = jnp.linspace(0, 0.5, 26)
     sol = kj.simulate(
         system, system.assemble_state([b]), 0.0, 0.5, ts=ts, max_steps=50000
@@ -292,8 +294,9 @@ def test_tension_never_negative_and_rigid_slack_is_reported():
     neg = np.maximum(-np.asarray(rig["tether.tension_a"]), 0.0)
     from scipy.integrate import trapezoid
 
-    np.testing.assert_allclose(rig["tether.slack_impulse"][-1], trapezoid(neg, dx=0.02),
-                               rtol=1e-2)  # fmt: skip
+    np.testing.assert_allclose(
+        rig["tether.slack_impulse"][-1], trapezoid(neg, dx=0.02), rtol=1e-2
+    )
 
 
 def test_energy_balance_with_drag_and_damping():
