@@ -18,6 +18,9 @@ __all__ = ["main"]
 CLI_MODULES: dict[str, str] = {
     "planar-parachute-load": "kitejax.cli._planar",
     "canopy-payload": "kitejax.cli._canopy",
+    # tethered multi-body kinds (issue 9)
+    "wind-kite": "kitejax.cli._tethered",
+    "canopy-riser-payload": "kitejax.cli._tethered",
 }
 
 

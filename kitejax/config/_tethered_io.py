@@ -55,7 +55,7 @@ from ..physics._tether import ElasticLink, LumpedThread, RigidLink
 from ..systems._canopy import G0, canopy_initial_state
 from ..physics._frames import quat_to_dcm
 from ..systems._multibody import Body, BodyPoint, Link, TetheredBodies, euler321_along
-from . import _canopy_io as cio
+import kitejax.config._canopy_io as cio
 
 __all__ = ["TetheredCase", "from_toml", "load_case"]
 

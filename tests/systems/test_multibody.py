@@ -425,3 +425,19 @@ def test_ensemble_over_tether_parameters_equals_loop():
             atol=1e-9,
         )
         np.testing.assert_allclose(ens.ys[b], one.ys, rtol=1e-7, atol=1e-8)
+
+
+def test_cli_simulates_the_bundled_tethered_kinds(tmp_path):
+    import json
+
+    from kitejax.cli._main import main
+
+    for name in ("wind_kite", "canopy_riser_payload"):
+        out = tmp_path / name
+        rc = main(["simulate", str(ROOT / f"data/systems/{name}.toml"), "--t1", "1.0",
+                   "--out", str(out), "--no-plot"])  # fmt: skip
+        assert rc == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["t_end_s"] == 1.0 and summary["min_tension_N"] >= 0.0
+        header = (out / "trajectory.csv").read_text().splitlines()[0]
+        assert "tension_a" in header and "seed_angles[0]" in header
