@@ -47,15 +47,16 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+import kitejax.config._canopy_io as cio
+
 from .._toml import ConfigError, TomlDoc
 from ..physics._aero import AxisymmetricAero
 from ..physics._bodies import ApparentMass, MassProperties
+from ..physics._frames import quat_to_dcm
 from ..physics._payload import shift_inertia_to_point
 from ..physics._tether import ElasticLink, LumpedThread, RigidLink
 from ..systems._canopy import G0, canopy_initial_state
-from ..physics._frames import quat_to_dcm
 from ..systems._multibody import Body, BodyPoint, Link, TetheredBodies, euler321_along
-import kitejax.config._canopy_io as cio
 
 __all__ = ["TetheredCase", "from_toml", "load_case"]
 
