@@ -202,6 +202,8 @@ from .identify._uncertainty import (
 
 # --- tethers and tethered multi-body systems (issue 9) ---
 # isort: split
+from .config._tethered_io import TetheredCase
+from .config._tethered_io import load_case as load_tethered_case
 from .physics._tether import (
     AbstractReel,
     AbstractTether,

@@ -218,9 +218,20 @@ def _initial(doc: TomlDoc, system: TetheredBodies, L: float, trailing: bool):
     return system.assemble_state([y_main, y_other])
 
 
-def load_case(doc: TomlDoc) -> TetheredCase:
+def load_case(doc) -> TetheredCase:
     """Parse a tethered system file completely (system, initial state, controls,
-    simulation options)."""
+    simulation options).
+
+    **Arguments:**
+
+    - `doc`: a path or a parsed [`TomlDoc`][].
+
+    **Returns:** a [`TetheredCase`][] (`system`, `y0`, `controls`, `t1`, ...).
+    """
+    if not isinstance(doc, TomlDoc):
+        from .._toml import load_toml
+
+        doc = load_toml(doc)
     top = doc.section("system")
     kind = top.get_str("kind", choices=set(KINDS))
     _check_top(doc, kind)
