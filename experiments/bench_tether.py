@@ -96,7 +96,8 @@ def main():
                     continue
                 cost, comp, steps, ok = timed(system, y0, solver, t1)
                 flag = "" if ok else " (failed)"
-                row = f"| {N} | {EA:.0e} | {name} | {cost:.3g} | {steps}{flag} | {comp:.1f} |"
+                row = (f"| {N} | {EA:.0e} | {name} | {cost:.3g} | {steps}{flag} | "
+                       f"{comp:.1f} |")  # fmt: skip
                 rows.append(row)
                 print(row, flush=True)
     rtf = wind_kite_rtf()
