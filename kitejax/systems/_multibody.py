@@ -434,7 +434,10 @@ class TetheredBodies(AbstractSystem):
         `tension_a`, `tension_b` (N, at each end), `end_a_ned`, `end_b_ned`,
         `length` (unstretched, m); a rigid link adds `slack` (the solved tension is
         negative) and `slack_impulse`; a thread adds `nodes_ned` (N + 1, 3) and
-        `tension` per segment. Also `delta`, `delta_delta`.
+        `tension` per segment. `tether_force` and `tether_force_b` are the first
+        link's tensions at its ends a and b (what a load cell there reads: the
+        `tether_force` channel kind reads end a, `output:tether_force_b` end b).
+        Also `delta`, `delta_delta`.
         """
         bst, forces, lengths, nu_dot, T_rigid = self._evaluate(t, y, controls)
         out: dict[str, Array] = {}
@@ -460,6 +463,10 @@ class TetheredBodies(AbstractSystem):
                 j += 1
             else:
                 out[p + "tension_a"], out[p + "tension_b"] = f.tension_a, f.tension_b
+        if self.links:  # the load-cell outputs the `tether_force` channel kinds read
+            first = self.links[0].prefix
+            out["tether_force"] = out[first + "tension_a"]
+            out["tether_force_b"] = out[first + "tension_b"]
         ctrl = self._controls(t, controls)
         out["delta"], out["delta_delta"] = ctrl[0], ctrl[1]
         return out

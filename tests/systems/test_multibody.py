@@ -441,3 +441,17 @@ def test_cli_simulates_the_bundled_tethered_kinds(tmp_path):
         assert summary["t_end_s"] == 1.0 and summary["min_tension_N"] >= 0.0
         header = (out / "trajectory.csv").read_text().splitlines()[0]
         assert "tension_a" in header and "seed_angles[0]" in header
+
+
+def test_tether_force_channel_reads_the_load_cell_at_either_end():
+    from kitejax.identify._measurement import measurement_for
+    from kitejax.logs._flightlog import Channel
+
+    system = _system()
+    y0 = _y0(system)
+    out = jax.jit(lambda y: system.outputs(0.0, y, None))(y0)
+    for kind, key in (("tether_force", "tether.tension_a"),
+                      ("output:tether_force_b", "tether.tension_b")):  # fmt: skip
+        ch = Channel(name="load", kind=kind, t=np.zeros(1), values=np.zeros((1, 1)))
+        m = measurement_for(ch, system)
+        np.testing.assert_allclose(m(system, 0.0, y0, None), [out[key]])
