@@ -110,9 +110,19 @@ def _with_overrides(text: str, path: str, overrides: dict[str, dict]) -> str:
     return new_text
 
 
+def _tethered_scenario(system, doc: TomlDoc):
+    from ..config._tethered_io import load_case as load_tethered
+
+    case = load_tethered(doc)
+    return case.y0, 0.0, case.t1, case.controls
+
+
 _SCENARIOS = {
     "planar-parachute-load": _planar_scenario,
     "canopy-payload": _canopy_scenario,
+    # tethered multi-body kinds (issue 9)
+    "wind-kite": _tethered_scenario,
+    "canopy-riser-payload": _tethered_scenario,
 }
 
 

@@ -455,3 +455,22 @@ def test_tether_force_channel_reads_the_load_cell_at_either_end():
         ch = Channel(name="load", kind=kind, t=np.zeros(1), values=np.zeros((1, 1)))
         m = measurement_for(ch, system)
         np.testing.assert_allclose(m(system, 0.0, y0, None), [out[key]])
+
+
+@pytest.mark.slow
+def test_make_drop_records_tether_force_at_both_koushes(tmp_path):
+    from kitejax.cli._main import main
+
+    sensors = tmp_path / "sensors.toml"
+    sensors.write_text(
+        '[sensors.gnss]\nkind = "position_ned"\nrate = 10.0\nsigma = [0.5, 0.5, 1.0]\n'
+        '[sensors.load_main]\nkind = "tether_force"\nrate = 20.0\nsigma = [2.0]\n'
+        '[sensors.load_brake]\nkind = "output:tether_force_b"\nrate = 20.0\n'
+        'sigma = [2.0]\nunits = ["N"]\n'
+    )
+    out = tmp_path / "drop"
+    rc = main(["make-drop", str(ROOT / "data/systems/wind_kite.toml"), "--out", str(out),
+               "--t1", "2.0", "--sensors", str(sensors)])  # fmt: skip
+    assert rc == 0
+    header = (out / "log.csv").read_text().splitlines()[0]
+    assert "load_main" in header and "load_brake" in header
