@@ -80,9 +80,17 @@ def wind_kite_rtf(t1=20.0):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
+    p.add_argument(
+        "--implicit-max-n",
+        type=int,
+        default=50,
+        help="skip Kvaerno5 above this N (it is slow here)",
+    )
     args = p.parse_args()
     Ns = (2, 10, 50) if args.quick else (2, 5, 10, 20, 50)
-    EAs = (1e4, 1e6)
+    if args.quick:  # the stiff corner first
+        Ns = (50, 10, 2)
+    EAs = (1e6, 1e4) if args.quick else (1e4, 1e6)
     solvers = {"Tsit5": diffrax.Tsit5(), "Dopri5": diffrax.Dopri5(),
                "Kvaerno5": diffrax.Kvaerno5()}  # fmt: skip
     rows = ["| N | EA (N) | solver | wall s per simulated s | steps (2 s) | compile s |",
@@ -93,6 +101,8 @@ def main():
             system, y0 = case(N, EA)
             for name, solver in solvers.items():
                 if name == "Dopri5" and N not in (10,):
+                    continue
+                if name == "Kvaerno5" and N > args.implicit_max_n:
                     continue
                 cost, comp, steps, ok = timed(system, y0, solver, t1)
                 flag = "" if ok else " (failed)"
