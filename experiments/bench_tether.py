@@ -62,7 +62,7 @@ def wind_kite_rtf(t1=20.0):
     path.write_text(src.read_text().replace('model = "rigid"', 'model = "thread"', 1))
     case_ = kj.load_tethered_case(path)
     out = {}
-    for name, solver in (("Tsit5", diffrax.Tsit5()), ("Kvaerno5", diffrax.Kvaerno5())):
+    for name, solver in (("Tsit5", diffrax.Tsit5()),):
         kw = dict(ts=jnp.linspace(0, t1, 5), controls=case_.controls, solver=solver,
                   rtol=1e-6, atol=1e-6, max_steps=400_000)  # fmt: skip
         kj.simulate(case_.system, case_.y0, 0.0, t1, **kw).ys.block_until_ready()
@@ -110,7 +110,7 @@ def main():
                        f"{comp:.1f} |")  # fmt: skip
                 rows.append(row)
                 print(row, flush=True)
-    rtf = wind_kite_rtf()
+    rtf = wind_kite_rtf()  # Tsit5 only: Kvaerno5 took far longer (see the table)
     rows.append("")
     for name, (r, steps, ok) in rtf.items():
         line = (f"wind-kite, 10-segment thread, {name}: real-time factor {r:.2f} "
