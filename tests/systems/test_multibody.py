@@ -427,6 +427,7 @@ def test_ensemble_over_tether_parameters_equals_loop():
         np.testing.assert_allclose(ens.ys[b], one.ys, rtol=1e-7, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_cli_simulates_the_bundled_tethered_kinds(tmp_path):
     import json
 
