@@ -262,4 +262,31 @@ from .config._montecarlo import (
 )
 from .config._sensitivity import SensitivityConfig, load_sensitivity
 
+# --- tethers and tethered multi-body systems (issue 9) ---
+# isort: split
+from .config._tethered_io import TetheredCase
+from .config._tethered_io import load_case as load_tethered_case
+from .physics._tether import (
+    AbstractReel,
+    AbstractTether,
+    ElasticLink,
+    FixedLength,
+    LumpedThread,
+    ReelSchedule,
+    RigidLink,
+    TetherEnds,
+    TetherForces,
+    TetherLength,
+    smooth_tension,
+)
+from .systems._multibody import (
+    Body,
+    BodyPoint,
+    FreeEnd,
+    GroundPoint,
+    Link,
+    TetheredBodies,
+    euler321_along,
+)
+
 __version__ = "0.1.0"

@@ -63,6 +63,19 @@ from ._payload import compose_mass_properties as compose_mass_properties
 from ._payload import point_mass as point_mass
 from ._payload import point_mass_inertia as point_mass_inertia
 from ._payload import rigid_payload as rigid_payload
+
+# tethers (issue 9)
+from ._tether import AbstractReel as AbstractReel
+from ._tether import AbstractTether as AbstractTether
+from ._tether import ElasticLink as ElasticLink
+from ._tether import FixedLength as FixedLength
+from ._tether import LumpedThread as LumpedThread
+from ._tether import ReelSchedule as ReelSchedule
+from ._tether import RigidLink as RigidLink
+from ._tether import TetherEnds as TetherEnds
+from ._tether import TetherForces as TetherForces
+from ._tether import TetherLength as TetherLength
+from ._tether import smooth_tension as smooth_tension
 from ._wind import AbstractWind as AbstractWind
 from ._wind import ConstantWind as ConstantWind
 from ._wind import LogWind as LogWind

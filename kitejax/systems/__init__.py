@@ -8,6 +8,15 @@ from ._base import AbstractSystem as AbstractSystem
 from ._base import ParamRef as ParamRef
 from ._canopy import CanopyPayload as CanopyPayload
 from ._canopy import canopy_initial_state as canopy_initial_state
+
+# tethered multi-body systems (issue 9)
+from ._multibody import Body as Body
+from ._multibody import BodyPoint as BodyPoint
+from ._multibody import FreeEnd as FreeEnd
+from ._multibody import GroundPoint as GroundPoint
+from ._multibody import Link as Link
+from ._multibody import TetheredBodies as TetheredBodies
+from ._multibody import euler321_along as euler321_along
 from ._planar import PLANAR_PARAMETER_NAMES as PLANAR_PARAMETER_NAMES
 from ._planar import PlanarParachuteLoad as PlanarParachuteLoad
 from ._planar_stability import Equilibrium as Equilibrium
