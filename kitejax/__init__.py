@@ -218,7 +218,7 @@ from .logs._map_template import MapTemplate, map_template, write_map_template
 
 # the scenario (initial state, controls, end time) a system file describes
 # isort: split
-from .cli._virtual import scenario_from_doc
+from .config._scenario import scenario_from_doc
 
 # --- Monte Carlo and sensitivities (issue 11) ---
 # isort: split

@@ -172,7 +172,7 @@ def _y0_from_log(system, log) -> np.ndarray | None:
 
 def _scenario(system, doc):
     try:
-        from ._virtual import scenario_from_doc
+        from ..config._scenario import scenario_from_doc
 
         return scenario_from_doc(system, doc)
     except (ConfigError, ImportError, AttributeError, ValueError):

@@ -23,38 +23,13 @@ import re
 import shlex
 import sys
 import tomllib
-from typing import Any
 
 from .._atomic import check_not_input
-from .._toml import ConfigError, TomlDoc, loads_toml
-from ..config._system_file import load_system, system_kind
+from .._toml import ConfigError, loads_toml
+from ..config._scenario import scenario_from_doc
+from ..config._system_file import load_system
 
-__all__ = ["make_drop_command", "scenario_from_doc"]
-
-
-def _planar_scenario(system, doc: TomlDoc):
-    from ..config._planar_io import read_planar_file
-
-    pf = read_planar_file(doc)
-    if not system.is_dimensional:
-        raise doc.error(
-            "make-drop needs an SI planar system (give [reference] r, rho, g or use "
-            "[dimensional]): virtual sensors measure in SI units"
-        )
-    if pf.initial is None:
-        raise doc.error("make-drop needs an [initial] table (alpha_deg, ...)")
-    alpha, beta, rate, speed = pf.initial
-    y0 = system.initial_state(alpha, beta, rate, speed * float(system.v0()))
-    return y0, 0.0, pf.t1, None
-
-
-def _canopy_scenario(system, doc: TomlDoc):
-    # The canopy module reads the file's [initial], [controls] and [simulate] tables;
-    # using its reader keeps make-drop and `kitejax simulate` on the same scenario.
-    from ..config._canopy_io import load_case
-
-    case = load_case(doc)
-    return case.y0, 0.0, case.t1, case.controls
+__all__ = ["make_drop_command"]
 
 
 def _toml_value(v) -> str:
@@ -108,30 +83,6 @@ def _with_overrides(text: str, path: str, overrides: dict[str, dict]) -> str:
                 f"layout is unusual); edit the system file instead"
             )
     return new_text
-
-
-def _tethered_scenario(system, doc: TomlDoc):
-    from ..config._tethered_io import load_case as load_tethered
-
-    case = load_tethered(doc)
-    return case.y0, 0.0, case.t1, case.controls
-
-
-_SCENARIOS = {
-    "planar-parachute-load": _planar_scenario,
-    "canopy-payload": _canopy_scenario,
-    # tethered multi-body kinds (issue 9)
-    "wind-kite": _tethered_scenario,
-    "canopy-riser-payload": _tethered_scenario,
-}
-
-
-def scenario_from_doc(system, doc: TomlDoc) -> tuple[Any, float, float | None, Any]:
-    """`(y0, t0, t1 or None, controls)` of a system file's own scenario."""
-    kind = system_kind(doc)
-    if kind not in _SCENARIOS:
-        raise ConfigError(f"{doc.path}: make-drop does not support system kind {kind!r}")
-    return _SCENARIOS[kind](system, doc)
 
 
 def _command_line(args: argparse.Namespace) -> str:

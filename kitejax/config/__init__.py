@@ -7,6 +7,7 @@ from ._montecarlo import MonteCarloConfig as MonteCarloConfig
 from ._montecarlo import RunCase as RunCase
 from ._montecarlo import load_montecarlo as load_montecarlo
 from ._montecarlo import load_run_case as load_run_case
+from ._scenario import scenario_from_doc as scenario_from_doc
 from ._sensitivity import SensitivityConfig as SensitivityConfig
 from ._sensitivity import load_sensitivity as load_sensitivity
 from ._system_file import (

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import kitejax as kj
+from kitejax import scenario_from_doc
 from kitejax._toml import load_toml
-from kitejax.cli._virtual import scenario_from_doc
 from kitejax.config._system_file import load_system
 from kitejax.identify._equation_error import (
     canopy_states_from_log,
