@@ -81,7 +81,11 @@ def _simulate_record(root: _Root, k: int, data: _RecordData, cfg: _SimConfig):
     """Simulate record `k` over its segments (one vmapped batch); returns
     (flattened states (K*L, n), segment end states (K, n), success flags (K,))."""
     system = root.system
-    y0 = root.initial_state(k)
+    # The barrier keeps XLA from fusing the start-state computation (the rotated
+    # initial attitude) into the vmapped solve: without it (jax 0.10.2, CPU) the solve
+    # started from a wrong, non-unit quaternion whenever `y0.attitude` was non-zero,
+    # so values and derivatives were wrong (tests/identify/test_problem_start_state.py).
+    y0 = jax.lax.optimization_barrier(root.initial_state(k))
     starts = jnp.concatenate([y0[None, :], root.seg_states[k]], axis=0)
 
     def one(s0, ta, tb, ts):
