@@ -6,7 +6,6 @@ aerodynamic weights, the wind, the IMU biases and the whole initial state free. 
 import importlib.util
 import pathlib
 
-import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -24,16 +23,10 @@ def test_axisymmetric_drop_recovers_the_apparent_masses(tmp_path):
     assert s["status"] == "converged"
     assert set(s["ties"]) == {"lambda_22", "lambda_26", "lambda_55"}
     rows = {r["name"]: r for r in s["parameters"]}
-    att = [n for n in rows if n.startswith("y0.attitude")]
-    # Every parameter within 3 standard errors of the truth, except the initial
-    # attitude, held to 1 deg: the fit ends about 0.5 deg from the true attitude
-    # (z about -5 about body y), with a cost 197 below the cost at the truth. Open:
-    # at the true (planar-swing) start the forward-mode Jacobian of the gyro rows
-    # differs from central differences by ~6 %, independent of rtol (1e-7 and 1e-11),
-    # while at the offset start they agree to 2e-6; suspect the derivative of the
-    # axisymmetric aerodynamics near axial flow.
+    # Every parameter, the initial attitude included, within 3 standard errors of the
+    # truth (run after the fix of the start-state miscompilation in
+    # kitejax/identify/_problem.py: worst |z| 2.0, y0.attitude[1] at -0.9, the cost
+    # 11 below the cost at the truth; before it the attitude sat 5 standard errors
+    # off, held here only to 1 deg).
     for n, r in rows.items():
-        if n not in att:
-            assert abs(r["z"]) <= 3, (n, r)
-    for n in att:
-        assert abs(np.degrees(rows[n]["estimate"] - rows[n]["truth"])) < 1.0, rows[n]
+        assert abs(r["z"]) <= 3, (n, r)
