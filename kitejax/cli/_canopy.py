@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import io
 import json
 import math
-import os
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._atomic import atomic_savefig, atomic_write_text
 from ..analysis._linearise import linearise, mode_table, modes
 from ..analysis._linearise import trim as _trim
-from ..analysis._simulate import simulate as _simulate
 from ..config._canopy_io import load_case
 from ..physics._wind import NoWind
+from ._case import run_case, write_csv
 
 __all__ = ["simulate", "simulate_command", "stability", "trim", "trim_command"]
 
@@ -146,25 +144,8 @@ def simulate_command(system, doc, args) -> int:
     """Simulate the file's `[initial]` state with its `[controls]`; write a CSV of
     outputs, a JSON summary and (unless --no-plot) a figure."""
     case = load_case(doc)
-    t1 = case.t1 if getattr(args, "t1", None) is None else float(args.t1)
-    if not t1 > 0:
-        raise ValueError(f"--t1 must be > 0, got {t1!r}")
-    out_dir = args.out or os.path.join("out", case.name)
-    files = [os.path.join(out_dir, n) for n in ("trajectory.csv", "summary.json",
-                                                "trajectory.png")]  # fmt: skip
-    check_not_input(files, [doc.path])
-    ts = jnp.linspace(0.0, t1, case.n_save)
-    jumps = None
-    if case.controls is not None:
-        jumps = case.controls.jump_times()
-    tr = _simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
-                  rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
-                  jump_ts=jumps)  # fmt: skip
-    if not bool(tr.success):
-        raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
-    out = tr.outputs(system, case.controls)
-    ok = np.asarray(tr.valid)
-    cols, data = ["t"], [np.asarray(tr.ts)[ok]]
+    tr, out, ok, out_dir, files = run_case(system, case, doc, args)
+    cols, data = [], []
     for k in _CSV_KEYS:
         v = np.asarray(out[k])[ok]
         if v.ndim == 1:
@@ -174,10 +155,7 @@ def simulate_command(system, doc, args) -> int:
             for j in range(v.shape[1]):
                 cols.append(f"{k}[{j}]")
                 data.append(v[:, j])
-    arr = np.stack(data, axis=1)
-    buf = io.StringIO()
-    np.savetxt(buf, arr, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
-    atomic_write_text(files[0], buf.getvalue())
+    write_csv(files[0], np.asarray(tr.ts)[ok], cols, data)
     pos = np.asarray(out["position_ned"])[ok]
     summary = {
         "system": case.name,

@@ -7,16 +7,13 @@ negative and its slack impulse, never hidden) and `trajectory.png`.
 
 from __future__ import annotations
 
-import io
 import json
-import os
 
-import jax.numpy as jnp
 import numpy as np
 
-from .._atomic import atomic_savefig, atomic_write_text, check_not_input
-from ..analysis._simulate import simulate as _simulate
+from .._atomic import atomic_savefig, atomic_write_text
 from ..config._tethered_io import load_case
+from ._case import run_case, write_csv
 
 __all__ = ["simulate"]
 
@@ -43,28 +40,10 @@ def _columns(system, out, ok):
 def simulate_command(system, doc, args) -> int:
     """Simulate the file's `[initial]` state with its `[controls]`."""
     case = load_case(doc)
-    t1 = case.t1 if getattr(args, "t1", None) is None else float(args.t1)
-    if not t1 > 0:
-        raise ValueError(f"--t1 must be > 0, got {t1!r}")
-    out_dir = args.out or os.path.join("out", case.name)
-    files = [os.path.join(out_dir, n) for n in ("trajectory.csv", "summary.json",
-                                                "trajectory.png")]  # fmt: skip
-    check_not_input(files, [doc.path])
-    ts = jnp.linspace(0.0, t1, case.n_save)
-    jumps = None if case.controls is None else case.controls.jump_times()
-    tr = _simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
-                   rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
-                   jump_ts=jumps)  # fmt: skip
-    if not bool(tr.success):
-        raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
-    out = tr.outputs(system, case.controls)
-    ok = np.asarray(tr.valid)
+    tr, out, ok, out_dir, files = run_case(system, case, doc, args)
     t = np.asarray(tr.ts)[ok]
     cols, data = _columns(system, out, ok)
-    buf = io.StringIO()
-    np.savetxt(buf, np.stack([t, *data], axis=1), delimiter=",",
-               header=",".join(["t", *cols]), comments="", fmt="%.10g")  # fmt: skip
-    atomic_write_text(files[0], buf.getvalue())
+    write_csv(files[0], t, cols, data)
     lp = system.links[0].prefix
     Ta = np.asarray(out[lp + "tension_a"])[ok]
     summary = {
