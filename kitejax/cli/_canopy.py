@@ -14,7 +14,7 @@ from ..analysis._linearise import linearise, mode_table, modes
 from ..analysis._linearise import trim as _trim
 from ..config._canopy_io import load_case
 from ..physics._wind import NoWind
-from ._case import run_case, write_csv
+from ._case import columns, run_case, write_csv
 
 __all__ = ["simulate", "simulate_command", "stability", "trim", "trim_command"]
 
@@ -145,16 +145,7 @@ def simulate_command(system, doc, args) -> int:
     outputs, a JSON summary and (unless --no-plot) a figure."""
     case = load_case(doc)
     tr, out, ok, out_dir, files = run_case(system, case, doc, args)
-    cols, data = [], []
-    for k in _CSV_KEYS:
-        v = np.asarray(out[k])[ok]
-        if v.ndim == 1:
-            cols.append(k)
-            data.append(v)
-        else:
-            for j in range(v.shape[1]):
-                cols.append(f"{k}[{j}]")
-                data.append(v[:, j])
+    cols, data = columns(out, _CSV_KEYS, ok)
     write_csv(files[0], np.asarray(tr.ts)[ok], cols, data)
     pos = np.asarray(out["position_ned"])[ok]
     summary = {

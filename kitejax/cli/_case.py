@@ -12,7 +12,7 @@ import numpy as np
 from .._atomic import atomic_write_text, check_not_input
 from ..analysis._simulate import simulate
 
-__all__ = ["run_case", "write_csv"]
+__all__ = ["columns", "run_case", "write_csv"]
 
 OUTPUT_FILES = ("trajectory.csv", "summary.json", "trajectory.png")
 
@@ -48,3 +48,19 @@ def write_csv(path: str, t, cols: list[str], data: list) -> None:
     np.savetxt(buf, np.stack([np.asarray(t), *data], axis=1), delimiter=",",
                header=",".join(["t", *cols]), comments="", fmt="%.10g")  # fmt: skip
     atomic_write_text(path, buf.getvalue())
+
+
+def columns(out: dict, keys, ok) -> tuple[list[str], list]:
+    """The named outputs at the valid samples as CSV columns: a scalar output is one
+    column `k`, a vector output one column `k[j]` per component."""
+    cols, data = [], []
+    for k in keys:
+        v = np.asarray(out[k])[ok]
+        if v.ndim == 1:
+            cols.append(k)
+            data.append(v)
+        else:
+            for j in range(v.shape[1]):
+                cols.append(f"{k}[{j}]")
+                data.append(v[:, j])
+    return cols, data

@@ -13,7 +13,7 @@ import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text
 from ..config._tethered_io import load_case
-from ._case import run_case, write_csv
+from ._case import columns, run_case, write_csv
 
 __all__ = ["simulate"]
 
@@ -24,17 +24,7 @@ def _columns(system, out, ok):
     keys = ["position_ned", "seed_angles", "alpha1", f"{p2}position_ned",
             f"{p2}seed_angles", f"{p2}alpha1", f"{lp}tension_a", f"{lp}tension_b",
             "delta", "delta_delta"]  # fmt: skip
-    cols, data = [], []
-    for k in keys:
-        v = np.asarray(out[k])[ok]
-        if v.ndim == 1:
-            cols.append(k)
-            data.append(v)
-        else:
-            for j in range(v.shape[1]):
-                cols.append(f"{k}[{j}]")
-                data.append(v[:, j])
-    return cols, data
+    return columns(out, keys, ok)
 
 
 def simulate_command(system, doc, args) -> int:
