@@ -175,7 +175,7 @@ def _scenario(system, doc):
         from ..config._scenario import scenario_from_doc
 
         return scenario_from_doc(system, doc)
-    except (ConfigError, ImportError, AttributeError, ValueError):
+    except (ConfigError, ValueError):  # no usable scenario: start from the log
         return None
 
 
