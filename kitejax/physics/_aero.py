@@ -48,6 +48,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -339,14 +340,20 @@ class PolynomialCoefficient(eqx.Module):
         **Arguments:**
 
         - `name`: the coefficient's name.
-        - `terms`: monomial names (see [`parse_monomial`][]) and their weights.
+        - `terms`: monomial names (see [`parse_monomial`][]) and their weights
+          (numbers, or scalar arrays, traced ones included).
 
         **Returns:** the [`PolynomialCoefficient`][] (terms in the given order).
         """
         exps = [parse_monomial(k) for k in terms]
-        return cls(
-            name, exps, np.asarray([float(v) for v in terms.values()], dtype=float)
-        )
+        values = list(terms.values())
+        if any(isinstance(v, jax.core.Tracer) for v in values):
+            # traced weights (a constructor under jit / vmap): kept as arrays, checked
+            # for shape by the constructor
+            weights = jnp.stack([jnp.asarray(v, dtype=float) for v in values])
+        else:
+            weights = np.asarray([float(v) for v in values], dtype=float)
+        return cls(name, exps, weights)
 
     def features(
         self, alpha: ArrayLike, beta: ArrayLike, delta: ArrayLike, delta_delta: ArrayLike
@@ -429,6 +436,50 @@ class AbstractCanopyAero(eqx.Module):
           canopies composes e.g. `"brake."`).
         """
 
+    @abc.abstractmethod
+    def extra_wrench(
+        self,
+        v_rel_O: Float[ArrayLike, "3"],
+        omega: Float[ArrayLike, "3"],
+        rho: ArrayLike,
+        delta: ArrayLike,
+        delta_delta: ArrayLike,
+    ) -> tuple[Vec3, Vec3]:
+        """The part of the wrench outside the coefficient model (rate damping, the drag
+        of a body at O, ...): `(F, M_O)` added to [`coefficient_wrench`][]; zeros for a
+        pure coefficient model. Not part of a linear model's `feature_matrix`: an
+        equation-error start on the vector field (`equation_error_start`) subtracts it
+        as a known contribution, or fits its parameters where they enter linearly.
+
+        **Arguments:** as for [`wrench`][].
+
+        **Returns:** `(F, M_O)`, each of shape `(3,)` (N, N m).
+        """
+
+    def coefficient_wrench(
+        self,
+        v_rel_O: Float[ArrayLike, "3"],
+        omega: Float[ArrayLike, "3"],
+        rho: ArrayLike,
+        delta: ArrayLike,
+        delta_delta: ArrayLike,
+    ) -> tuple[Vec3, Vec3]:
+        """The wrench of the coefficients alone, about the koush O, in body axes.
+
+        `v_D = v_rel_O + omega x r_D`, `q = 0.5 rho |v_D|^2`,
+        `F = -q S [C_x, C_y, C_z]`, `M_O = r_D x F + q S L [m_x, m_y, m_z]`.
+
+        **Arguments:** as for [`wrench`][].
+
+        **Returns:** `(F, M_O)`, each of shape `(3,)` (N, N m).
+        """
+        v_D = jnp.asarray(v_rel_O) + jnp.cross(jnp.asarray(omega), self.r_D)
+        q = 0.5 * rho * jnp.dot(v_D, v_D)
+        C = self.coefficients(v_D, delta, delta_delta)
+        F = -q * self.S * C[:3]
+        M = jnp.cross(self.r_D, F) + q * self.S * self.L * C[3:]
+        return F, M
+
     def wrench(
         self,
         v_rel_O: Float[ArrayLike, "3"],
@@ -437,10 +488,8 @@ class AbstractCanopyAero(eqx.Module):
         delta: ArrayLike,
         delta_delta: ArrayLike,
     ) -> tuple[Vec3, Vec3]:
-        """Aerodynamic force and moment about the koush O, in body axes.
-
-        `v_D = v_rel_O + omega x r_D`, `q = 0.5 rho |v_D|^2`,
-        `F = -q S [C_x, C_y, C_z]`, `M_O = r_D x F + q S L [m_x, m_y, m_z]`.
+        """Aerodynamic force and moment about the koush O, in body axes:
+        [`coefficient_wrench`][] plus [`extra_wrench`][].
 
         **Arguments:**
 
@@ -451,12 +500,9 @@ class AbstractCanopyAero(eqx.Module):
 
         **Returns:** `(F, M_O)`, each of shape `(3,)` (N, N m).
         """
-        v_D = jnp.asarray(v_rel_O) + jnp.cross(jnp.asarray(omega), self.r_D)
-        q = 0.5 * rho * jnp.dot(v_D, v_D)
-        C = self.coefficients(v_D, delta, delta_delta)
-        F = -q * self.S * C[:3]
-        M = jnp.cross(self.r_D, F) + q * self.S * self.L * C[3:]
-        return F, M
+        F, M = self.coefficient_wrench(v_rel_O, omega, rho, delta, delta_delta)
+        F_x, M_x = self.extra_wrench(v_rel_O, omega, rho, delta, delta_delta)
+        return F + F_x, M + M_x
 
     def _geometry_refs(self, get, prefix) -> dict[str, ParamRef]:
         refs = {
@@ -471,7 +517,9 @@ class AbstractCanopyAero(eqx.Module):
 class AbstractLinearCanopyAero(AbstractCanopyAero):
     """An aerodynamic model whose six coefficients are linear in its weights:
     `coefficients = feature_matrix(v_D, delta, deltaDelta) @ weight_vector()`. This is
-    what an equation-error (linear least-squares) start of a fit needs."""
+    what an equation-error (linear least-squares) start of a fit needs. The wrench
+    outside the coefficients ([`AbstractCanopyAero.extra_wrench`][]) is not part of
+    it."""
 
     @abc.abstractmethod
     def feature_matrix(
@@ -487,10 +535,11 @@ class AbstractLinearCanopyAero(AbstractCanopyAero):
     def weight_names(self) -> tuple[str, ...]:
         """Names of the weights (without prefix), e.g. `"C_x[a1d2]"`."""
 
-    def coefficients(
-        self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
-    ) -> Vec6:
-        return self.feature_matrix(v_D, delta, delta_delta) @ self.weight_vector()
+
+def _no_extra_wrench(v_rel_O, omega) -> tuple[Vec3, Vec3]:
+    """`extra_wrench` of a pure coefficient model: zeros (of the inputs' dtype)."""
+    z = jnp.zeros((3,), dtype=jnp.result_type(v_rel_O, omega, float))
+    return z, z
 
 
 def _nominal_diameter(S):
@@ -653,6 +702,9 @@ class PolynomialAero(AbstractLinearCanopyAero):
         return jnp.stack(
             [f @ c.weights for f, c in zip(feats, self._coeffs(), strict=True)]
         )
+
+    def extra_wrench(self, v_rel_O, omega, rho, delta, delta_delta):
+        return _no_extra_wrench(v_rel_O, omega)
 
     def weight_vector(self) -> Float[Array, " weights"]:
         return jnp.concatenate([c.weights for c in self._coeffs()])
@@ -899,6 +951,14 @@ class AxisymmetricAero(AbstractLinearCanopyAero):
             a = alpha ** (k - 1) * g
             cols.append(jnp.stack([zero, zero, zero, zero, -a * vz, a * vy]))
         return jnp.stack(cols, axis=1)
+
+    def coefficients(
+        self, v_D: Float[ArrayLike, "3"], delta: ArrayLike, delta_delta: ArrayLike
+    ) -> Vec6:
+        return self.feature_matrix(v_D, delta, delta_delta) @ self.weight_vector()
+
+    def extra_wrench(self, v_rel_O, omega, rho, delta, delta_delta):
+        return _no_extra_wrench(v_rel_O, omega)
 
     def weight_vector(self) -> Float[Array, " weights"]:
         return jnp.concatenate([self.C_T, self.C_N, self.C_m])

@@ -13,6 +13,7 @@ import math
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -76,6 +77,39 @@ class ConstantControl(AbstractControl):
         return jnp.stack([self.delta + z, self.delta_delta + z])
 
 
+def _schedule_times(ts):
+    """The breakpoint times of a schedule, checked (1-D, finite, strictly increasing)
+    where they are concrete; traced times (a constructor under jit / vmap) are checked
+    for shape only."""
+    if isinstance(ts, jax.core.Tracer):
+        arr = jnp.asarray(ts, dtype=float)
+        if arr.ndim != 1 or arr.shape[0] < 1:
+            raise ValueError(
+                f"ControlSchedule.ts must be a 1-D array of at least one time, got "
+                f"shape {arr.shape}"
+            )
+        return arr
+    ts_np = np.asarray(ts, dtype=float)
+    if ts_np.ndim != 1 or ts_np.size < 1:
+        raise ValueError(
+            f"ControlSchedule.ts must be a 1-D array of at least one time, got "
+            f"shape {ts_np.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(ts_np))
+    if bad.size:
+        raise ValueError(
+            f"ControlSchedule.ts[{bad[0]}] = {float(ts_np[bad[0]])!r} is not finite"
+        )
+    steps = np.diff(ts_np)
+    if np.any(steps <= 0.0):
+        i = int(np.flatnonzero(steps <= 0.0)[0])
+        raise ValueError(
+            f"ControlSchedule.ts must be strictly increasing: ts[{i}] = "
+            f"{float(ts_np[i])!r} >= ts[{i + 1}] = {float(ts_np[i + 1])!r}"
+        )
+    return ts_np
+
+
 class ControlSchedule(AbstractControl):
     """Controls tabulated at times `ts` (a breakpoint schedule or a logged series).
 
@@ -84,7 +118,9 @@ class ControlSchedule(AbstractControl):
       breakpoint (steps at `ts[1:]`, reported by [`AbstractControl.jump_times`][]).
 
     Before `ts[0]` and after `ts[-1]` the end values are held. Differentiable in
-    `delta` and `delta_delta` (array leaves); the breakpoint times are fixed abscissae.
+    `delta` and `delta_delta` (array leaves); the breakpoint times `ts` are array
+    leaves too (a schedule can be built under `jit` / `vmap`), checked only when
+    concrete.
 
     **Arguments:**
 
@@ -118,33 +154,16 @@ class ControlSchedule(AbstractControl):
                 f"ControlSchedule.interpolation must be 'linear' or 'previous', "
                 f"got {interpolation!r}"
             )
-        ts_np = np.asarray(ts, dtype=float)
-        if ts_np.ndim != 1 or ts_np.size < 1:
-            raise ValueError(
-                f"ControlSchedule.ts must be a 1-D array of at least one time, got "
-                f"shape {ts_np.shape}"
-            )
-        bad = np.flatnonzero(~np.isfinite(ts_np))
-        if bad.size:
-            raise ValueError(
-                f"ControlSchedule.ts[{bad[0]}] = {float(ts_np[bad[0]])!r} is not finite"
-            )
-        steps = np.diff(ts_np)
-        if np.any(steps <= 0.0):
-            i = int(np.flatnonzero(steps <= 0.0)[0])
-            raise ValueError(
-                f"ControlSchedule.ts must be strictly increasing: ts[{i}] = "
-                f"{float(ts_np[i])!r} >= ts[{i + 1}] = {float(ts_np[i + 1])!r}"
-            )
+        ts_arr = _schedule_times(ts)
         values = {}
         for name, v in (("delta", delta), ("delta_delta", delta_delta)):
             if v is None:
-                values[name] = jnp.zeros(ts_np.shape)
+                values[name] = jnp.zeros(ts_arr.shape)
                 continue
             arr = jnp.asarray(v, dtype=float)
-            if arr.shape != ts_np.shape:
+            if arr.shape != ts_arr.shape:
                 raise ValueError(
-                    f"ControlSchedule.{name} has shape {arr.shape}, ts has {ts_np.shape}"
+                    f"ControlSchedule.{name} has shape {arr.shape}, ts has {ts_arr.shape}"
                 )
             try:
                 arr_np = np.asarray(arr)
@@ -159,7 +178,7 @@ class ControlSchedule(AbstractControl):
                         f"ControlSchedule.from_series for logged data with gaps)"
                     )
             values[name] = arr
-        self.ts = jnp.asarray(ts_np)
+        self.ts = jnp.asarray(ts_arr)
         self.delta = values["delta"]
         self.delta_delta = values["delta_delta"]
         self.interpolation = interpolation

@@ -25,10 +25,13 @@ the front and from the bridle side.
 - The kite control unit's drag `-0.5 rho CdA_kcu |v_O| v_O` acts at O (no moment about
   O) with the velocity of O relative to the air.
 
-The body-axis coefficients are linear in the weights (`feature_matrix`), so an
-equation-error start works for `C_L, C_D, C_z` and the moments; the rate damping and
-the control unit's drag are added in [`KiteAero.wrench`][] and are not part of the
-feature matrix.
+The body-axis coefficients are linear in the weights (`feature_matrix`). The rate
+damping and the control unit's drag are the model's [`KiteAero.extra_wrench`][] (added
+to the coefficients' wrench by `wrench`), not columns of the feature matrix: they are
+linear in `m_p, m_q, m_r` and `CdA_kcu` but not of the form `q S C(v_D)` at D. The
+equation-error start (`kitejax.equation_error_start`) works on the vector field, so it
+subtracts them as known contributions, or fits `m_p, m_q, m_r`, `kcu.CdA` with the
+weights when they are named.
 """
 
 from collections.abc import Mapping
@@ -177,20 +180,20 @@ class KiteAero(AbstractLinearCanopyAero):
         return jnp.stack([-CL * lift[0] + CD * u[0], -CL * lift[1] + CD * u[1],
                           Cz + CD * u[2], mx, my, mz])  # fmt: skip
 
-    def wrench(self, v_rel_O, omega, rho, delta, delta_delta) -> tuple[Vec3, Vec3]:
-        """The polynomial wrench at D (as every canopy model) plus the rate damping
-        `q S L m_damp w L / (2 |v_D|)` and the control unit's drag at O.
+    def extra_wrench(self, v_rel_O, omega, rho, delta, delta_delta) -> tuple[Vec3, Vec3]:
+        """The wrench outside the coefficients: the rate damping
+        `q S L m_damp w L / (2 |v_D|)` (a moment) and the control unit's drag
+        `-0.5 rho CdA_kcu |v_O| v_O` at O (no moment about O).
 
         **Returns:** `(F, M_O)` in body axes (N, N m).
         """
-        F, M = super().wrench(v_rel_O, omega, rho, delta, delta_delta)
         v_D = jnp.asarray(v_rel_O) + jnp.cross(jnp.asarray(omega), self.r_D)
         speed = _safe_norm(v_D)
         q = 0.5 * rho * speed**2
         w_hat = jnp.asarray(omega) * self.L / (2.0 * jnp.maximum(speed, 1e-3))
-        M = M + q * self.S * self.L * self.rate_damping * w_hat
+        M = q * self.S * self.L * self.rate_damping * w_hat
         v_O = jnp.asarray(v_rel_O)
-        F = F - 0.5 * rho * self.CdA_kcu * _safe_norm(v_O) * v_O
+        F = -0.5 * rho * self.CdA_kcu * _safe_norm(v_O) * v_O
         return F, M
 
     def weight_vector(self) -> Float[Array, " weights"]:

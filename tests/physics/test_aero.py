@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import kitejax as kj
 from kitejax.physics._aero import (
     AbstractLinearCanopyAero,
     AxisymmetricAero,
@@ -547,6 +548,83 @@ def test_vmap_over_weights_equals_loop(ax_aero):
 
     batched = jax.jit(jax.vmap(F_of))(Ts)
     np.testing.assert_allclose(batched, np.stack([F_of(T) for T in Ts]), rtol=1e-14)
+
+
+def _kite(C_L=None, damping=(-0.3, -0.2, -0.5), cda=0.25):
+    return kj.KiteAero(19.75, C_L=C_L or {"const": 1.6, "a1": 2.5, "d1": -5.0},
+                       C_D={"const": 0.3, "a2": 0.5}, C_z={"b1": 0.8, "dd1": 0.5},
+                       m_x={"b1": 0.1}, m_z={"dd1": -0.05}, r_D=(-11.0, 0.0, 0.0),
+                       rate_damping=damping, CdA_kcu=cda)  # fmt: skip
+
+
+def test_models_built_from_traced_weights_under_vmap_and_jit_equal_a_loop():
+    # from_terms with traced weights: the constructors themselves under jit(vmap),
+    # against a loop over models built from concrete weights
+    ws = np.array([[0.8, -0.3, 0.1], [1.0, 0.2, -0.1], [0.6, 0.1, 0.0]])
+    v, w = np.array([4.0, 19.0, 1.5]), np.array([0.1, -0.05, 0.2])
+
+    def poly(c):
+        return PolynomialAero(20.0, C_x={"const": c[0], "a2": c[1]}, m_z={"b1": c[2]},
+                              r_D=(-3.0, 0.0, 0.0))  # fmt: skip
+
+    def kite(c):
+        return _kite(C_L={"const": c[0], "a1": c[1], "d1": c[2]})
+
+    wrench = eqx.filter_jit(lambda m: jnp.concatenate(m.wrench(v, w, RHO, 0.2, 0.1)))
+    for make in (poly, kite):
+        loop = np.stack([wrench(make([float(x) for x in c])) for c in ws])
+        batched = jax.jit(jax.vmap(lambda c, make=make: wrench(make(c))))(ws)
+        np.testing.assert_allclose(batched, loop, rtol=1e-14)
+    c = jax.jit(lambda x: PolynomialCoefficient.from_terms("C_x", {"a1": x}))(2.0)
+    assert c.weight_names() == ("C_x[a1]",) and float(c.weights[0]) == 2.0
+    with pytest.raises(ValueError, match="C_x: expected 1 weights"):
+        jax.jit(lambda x: PolynomialCoefficient.from_terms("C_x", {"a1": x}))(jnp.ones(2))
+
+
+def test_aero_models_override_only_abstract_methods():
+    # equinox's pattern: a concrete method of a base is never overridden (the extra
+    # wrench of a kite is the abstract hook extra_wrench, not an override of wrench)
+    for cls in (PolynomialAero, AxisymmetricAero, kj.KiteAero):
+        for name, attr in vars(cls).items():
+            if not callable(attr) or name.startswith("__"):
+                continue
+            for base in cls.__mro__[1:]:
+                if name in vars(base):
+                    assert getattr(vars(base)[name], "__isabstractmethod__", False), (
+                        f"{cls.__name__}.{name} overrides concrete {base.__name__}.{name}"
+                    )
+
+
+def test_kite_wrench_is_the_linear_coefficient_part_plus_the_known_extra():
+    # wrench = coefficient_wrench (F = -q S Phi[:3] w at D: linear in the weights) +
+    # extra_wrench (rate damping, KCU drag at O: independent of the weights, linear in
+    # m_p, m_q, m_r and CdA_kcu)
+    m = _kite()
+    v_O, omega, rho, d, dd = np.array([4.0, 19.0, 1.5]), OMEGA, 1.1, 0.2, -0.1
+    F, M = m.wrench(v_O, omega, rho, d, dd)
+    Fc, Mc = m.coefficient_wrench(v_O, omega, rho, d, dd)
+    Fx, Mx = m.extra_wrench(v_O, omega, rho, d, dd)
+    np.testing.assert_allclose(F, Fc + Fx, rtol=1e-15)
+    np.testing.assert_allclose(M, Mc + Mx, rtol=1e-15)
+    r_D = np.asarray(m.r_D)
+    v_D = v_O + np.cross(omega, r_D)
+    q = 0.5 * rho * v_D @ v_D
+    C = np.asarray(m.feature_matrix(v_D, d, dd)) @ np.asarray(m.weight_vector())
+    np.testing.assert_allclose(Fc, -q * 19.75 * C[:3], rtol=1e-13)
+    np.testing.assert_allclose(Mc, np.cross(r_D, Fc) + q * 19.75 * m.L * C[3:],
+                               rtol=1e-13)  # fmt: skip
+    bare = _kite(C_L={"const": 0.0}, damping=(0.0, 0.0, 0.0), cda=0.0)
+    np.testing.assert_allclose(m.extra_wrench(v_O, omega, rho, d, dd)[0],
+                               -0.5 * rho * 0.25 * np.linalg.norm(v_O) * v_O,
+                               rtol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(
+        Mx, q * 19.75 * m.L**2 * np.array([-0.3, -0.2, -0.5]) * omega
+        / (2 * np.linalg.norm(v_D)), rtol=1e-13, atol=1e-300
+    )  # fmt: skip
+    for z in bare.extra_wrench(v_O, omega, rho, d, dd):
+        np.testing.assert_array_equal(z, 0.0)
+    for z in PolynomialAero(1.0).extra_wrench(v_O, omega, rho, d, dd):
+        np.testing.assert_array_equal(z, 0.0)
 
 
 # ------------------------------------------------------------------- bad input

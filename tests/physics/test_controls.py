@@ -186,3 +186,24 @@ def test_jump_times_let_diffrax_integrate_steps_exactly():
     )
     np.testing.assert_allclose(sol.ys[-1], exact, rtol=1e-12)
     assert int(sol.stats["num_rejected_steps"]) <= 2
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "previous"])
+def test_constructor_under_jit_and_vmap_directly_equals_a_loop(interpolation):
+    # The constructor itself transformed (every argument traced, the times included):
+    # the concrete checks are skipped for traced times, the values agree with a loop.
+    tss = np.stack([TS, 1.5 * TS, TS + 0.25])
+    ds = np.stack([D, 2 * D, -D])
+
+    def at(ts, d):
+        return ControlSchedule(ts, d, DD, interpolation=interpolation)(3.3)
+
+    vm = jax.jit(jax.vmap(at))(jnp.asarray(tss), jnp.asarray(ds))
+    loop = np.stack([at(t, d) for t, d in zip(tss, ds, strict=True)])
+    np.testing.assert_allclose(vm, loop, rtol=1e-14)
+    built = jax.vmap(ControlSchedule)(jnp.asarray(tss), jnp.asarray(ds))
+    np.testing.assert_allclose(built.ts, tss)
+    jit_built = jax.jit(ControlSchedule)(jnp.asarray(TS), jnp.asarray(D))
+    np.testing.assert_allclose(jit_built(QUERY[4]), ControlSchedule(TS, D)(QUERY[4]))
+    with pytest.raises(ValueError, match="1-D array"):
+        jax.jit(ControlSchedule)(jnp.zeros((2, 2)), jnp.zeros((2, 2)))
