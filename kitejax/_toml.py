@@ -18,6 +18,7 @@ from typing import Any
 __all__ = ["ConfigError", "Section", "TomlDoc", "load_toml", "loads_toml"]
 
 _MISSING: Any = object()
+_HEADER_RE = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
 
 
 class ConfigError(ValueError):
@@ -37,20 +38,29 @@ class TomlDoc:
     lines: tuple[str, ...]
 
     def line_of(self, table: str | None, key: str | None = None) -> int | None:
-        """1-based line of `key` inside `[table]` (or of the table header), if found."""
+        """1-based line of `key` inside `[table]` (or of the table header), if found.
+
+        A key that is itself a table (`[table.key]`), or a table given only through
+        its sub-tables (`[name.sub]` without `[name]`), is found at the first such
+        header; a key given as a dotted key (`key.sub = 1`) at that line."""
         current = ""
-        header_re = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+        headers = []
         key_re = None
         if key is not None:
-            key_re = re.compile(r"^\s*[\"']?" + re.escape(key) + r"[\"']?\s*=")
+            key_re = re.compile(r"^\s*[\"']?" + re.escape(key) + r"[\"']?\s*[=.]")
         for i, raw in enumerate(self.lines, start=1):
-            m = header_re.match(raw)
+            m = _HEADER_RE.match(raw)
             if m:
                 current = m.group(1).replace(" ", "")
+                headers.append((i, current))
                 if key is None and table is not None and current == table:
                     return i
                 continue
             if key_re is not None and (table or "") == current and key_re.match(raw):
+                return i
+        full = ".".join(p for p in (table, key) if p)
+        for i, h in headers:
+            if h == full or h.startswith(full + "."):
                 return i
         if key is not None and table is not None and "." in table:
             # Dotted keys / inline tables: fall back to the parent table.
@@ -67,6 +77,21 @@ class TomlDoc:
 
     def error(self, message: str, table: str | None = None, key: str | None = None):
         return ConfigError(f"{self.where(table, key)}: {message}")
+
+    def check_top_level(self, allowed, kind: str) -> None:
+        """Reject top-level tables and keys not in `allowed` (a [`ConfigError`][]
+        naming the table or key, its file:line, the `kind` and the allowed names)."""
+        for k in self.data:
+            if k not in allowed:
+                # a table is located by its (first) header line, a plain key or an
+                # inline table by its own
+                table = isinstance(self.data[k], dict) and self.line_of(k) is not None
+                where = (k, None) if table else (None, k)
+                raise self.error(
+                    f"unknown top-level table or key '{k}' for kind {kind}; allowed: "
+                    f"{sorted(allowed)}",
+                    *where,
+                )
 
     def section(self, name: str, *, required: bool = True) -> Section:
         """The table `[name]` (dotted names for nested tables)."""

@@ -111,14 +111,7 @@ def _wrap(sec: Section, key: str | None, fn, *args, **kwargs):
 
 
 def _check_top(doc: TomlDoc) -> None:
-    for k in doc.data:
-        if k not in _TOP:
-            raise doc.error(
-                f"unknown top-level table or key '{k}' for kind canopy-payload; allowed: "
-                f"{sorted(_TOP)}",
-                None,
-                k,
-            )
+    doc.check_top_level(_TOP, "canopy-payload")
 
 
 def _mass_properties(doc: TomlDoc):

@@ -64,12 +64,7 @@ _G0 = 9.80665
 
 
 def _check_top(doc: TomlDoc) -> None:
-    for k in doc.data:
-        if k not in _TOP:
-            table = k if isinstance(doc.data[k], dict) else None
-            raise doc.error(f"unknown top-level table or key '{k}' for kind {KIND}; "
-                            f"allowed: {sorted(_TOP)}", table,
-                            None if table else k)  # fmt: skip
+    doc.check_top_level(_TOP, KIND)
 
 
 def _phase(doc: TomlDoc, name: str) -> DescentPhase:

@@ -87,12 +87,7 @@ _TOP = {"system", "kite", "kcu", "tether", "ground", "reel", "atmosphere", "wind
 
 
 def _check_top(doc: TomlDoc) -> None:
-    for k in doc.data:
-        if k not in _TOP:
-            # a table is located by its header line, a plain key by its own line
-            where = (k, None) if isinstance(doc.data[k], dict) else (None, k)
-            raise doc.error(f"unknown top-level table or key '{k}' for kind {KIND}; "
-                            f"allowed: {sorted(_TOP)}", *where)  # fmt: skip
+    doc.check_top_level(_TOP, KIND)
 
 
 def _aero(doc: TomlDoc, kcu_cda: float) -> KiteAero:

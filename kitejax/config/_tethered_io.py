@@ -86,19 +86,12 @@ class _Nested:
 
 
 def _check_top(doc: TomlDoc, kind: str) -> None:
-    for k in doc.data:
-        if k not in _TOP[kind]:
-            raise doc.error(
-                f"unknown top-level table or key '{k}' for kind {kind}; allowed: "
-                f"{sorted(_TOP[kind])}",
-                None,
-                k,
-            )
+    doc.check_top_level(_TOP[kind], kind)
     main = doc.section("main")
     for k in main.keys():
         if k not in {"canopy", "payload", "apparent_mass", "aero"}:
-            raise main.error(f"unknown table [main.{k}]; allowed: canopy, payload, "
-                             "apparent_mass, aero", k)  # fmt: skip
+            raise doc.error(f"unknown table [main.{k}]; allowed: canopy, payload, "
+                            "apparent_mass, aero", f"main.{k}")  # fmt: skip
 
 
 def _main_body(doc: TomlDoc) -> Body:

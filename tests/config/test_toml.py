@@ -53,3 +53,23 @@ def test_atomic_write(tmp_path):
     assert [q.name for q in p.parent.iterdir()] == ["x.txt"]
     with pytest.raises(ValueError, match="refusing to overwrite input"):
         check_not_input([p], [str(p)])
+
+
+def test_tables_given_through_sub_tables_or_dotted_keys_have_a_line():
+    text = "top = 1\nwire.len = 2.0\n\n[a.b]\nx = 1\n[a.c]\ny = 2\n[[runs]]\nz = 3\n"
+    doc = loads_toml(text, "t.toml")
+    assert doc.line_of("a") == 4  # no [a] header: its first sub-table
+    assert doc.line_of(None, "a") == 4  # the same, asked as a top-level key
+    assert doc.line_of("a", "c") == 6  # a key that is itself a table
+    assert doc.line_of(None, "wire") == 2  # a dotted key
+    assert doc.line_of("runs") == 8  # an array of tables
+    assert doc.line_of(None, "top") == 1 and doc.line_of("nothere") is None
+    with pytest.raises(ConfigError, match=r"t.toml:4 \[a\]: unknown top-level .*'a'"):
+        doc.check_top_level({"top", "wire", "runs"}, "demo")
+    with pytest.raises(ConfigError, match=r"t.toml:2 key 'wire': unknown top-level"):
+        doc.check_top_level({"top", "a", "runs"}, "demo")
+    inline = loads_toml("[system]\nk = 1\n\nextra = { a = 1 }\n", "i.toml")
+    sec = inline.section("system")
+    sec.get_int("k")
+    with pytest.raises(ConfigError, match=r"i.toml:4 key 'system.extra'"):
+        sec.finish()
