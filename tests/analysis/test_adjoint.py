@@ -11,9 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_simulate import _LinearDragFall
 
 import kitejax as kj
+
+from .test_simulate import _LinearDragFall
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 Y0 = jnp.array([100.0, 0.0])

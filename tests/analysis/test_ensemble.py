@@ -15,6 +15,8 @@ import pytest
 import kitejax as kj
 from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
 
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
 
 class _DragFall(kj.AbstractSystem):
     k: jax.Array
@@ -192,8 +194,8 @@ def test_sharded_over_two_cpu_devices_equals_single_device():
         import jax, jax.numpy as jnp, numpy as np
         jax.config.update("jax_enable_x64", True)
         assert len(jax.devices()) == 2, jax.devices()
-        import sys; sys.path.insert(0, {os.path.dirname(__file__)!r})
-        from test_ensemble import BASE, KS, TS
+        import sys; sys.path.insert(0, {ROOT!r})  # the checkout: tests is a package
+        from tests.analysis.test_ensemble import BASE, KS, TS
         from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
         sysb = batch_parameters(BASE, ["k"], KS)
         y0 = jnp.array([800.0, 0.0])
@@ -202,7 +204,7 @@ def test_sharded_over_two_cpu_devices_equals_single_device():
         np.testing.assert_allclose(np.asarray(a.ys), np.asarray(b.ys), rtol=1e-12)
         assert a.ys.shape[0] == 5
         # A failed member under sharding (3 members over 2 devices: padded).
-        from test_ensemble import FAIL_KS, FAIL_Y0, _check_failed_member
+        from tests.analysis.test_ensemble import FAIL_KS, FAIL_Y0, _check_failed_member
         import kitejax as kj
         singles = [kj.simulate(BASE.with_parameters(["k"], FAIL_KS[b]), FAIL_Y0, 0.0,
                                20.0, ts=TS, max_steps=60) for b in (0, 2)]

@@ -18,14 +18,15 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-# The drag-fall system of test_ensemble.py (a vertical fall with quadratic drag, an
-# optional control force, ground impact at h = 0): BASE, and the drags KS.
-from test_ensemble import BASE, KS  # noqa: E402  (tests/analysis is on sys.path)
-
 import kitejax as kj
 from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
 
+# The drag-fall system of test_ensemble.py (a vertical fall with quadratic drag, an
+# optional control force, ground impact at h = 0): BASE, and the drags KS.
+from .test_ensemble import BASE, KS
+
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
 SEED001 = os.path.join(HERE, "..", "..", "data", "systems", "seed001.toml")
 
 
@@ -205,8 +206,8 @@ def test_sharded_over_four_cpu_devices_equals_unsharded():
         import jax, jax.numpy as jnp, numpy as np
         jax.config.update("jax_enable_x64", True)
         assert len(jax.devices()) == 4, jax.devices()
-        import sys; sys.path.insert(0, {HERE!r})
-        from test_ensemble_fast import _planar_batch, BASE, KS, Y0S, TS
+        import sys; sys.path.insert(0, {ROOT!r})  # the checkout: tests is a package
+        from tests.analysis.test_ensemble_fast import _planar_batch, BASE, KS, Y0S, TS
         import kitejax.analysis._ensemble as ens
         from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
         ens._LOCKSTEP_SHARD_MIN = 1  # shard even these small batches

@@ -28,10 +28,7 @@ def _load(text, path="bad.toml"):
 
 
 def test_bundled_file_loads_and_matches_python(text):
-    import sys
-
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1] / "systems"))
-    from test_canopy import ram_air
+    from ..systems.test_canopy import ram_air
 
     sysm = _load(text, FILE)
     ref = ram_air()

@@ -7,12 +7,13 @@ import os
 
 import numpy as np
 import pytest
-from test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
 
 from kitejax.identify._fit import FitRecord, fit
 from kitejax.identify._records import _bucket, _whiten, _whitening
 from kitejax.logs._channel_map import ConfigError, channel_map_from_text, read_csv_text
 from kitejax.logs._flightlog import Channel, FlightLog
+
+from .test_identify import FREE, TRUE, Y0, _x  # noqa: E402  (same linear test system)
 
 T = np.linspace(0.0, 4.0, 81)
 SW, SM, TAU = 0.05, 0.08, 1.5  # white, Gauss-Markov sigma, correlation time (s)

@@ -7,11 +7,12 @@ import shutil
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_identify import FREE, TRUE, Y0, _log
 
 from kitejax.cli._main import main
 from kitejax.identify._fit import FitRecord, fit
 from kitejax.identify._report import channel_metrics, format_table, write_report
+
+from .test_identify import FREE, TRUE, Y0, _log
 
 
 def test_channel_metrics_closed_form():

@@ -7,7 +7,6 @@ import pathlib
 
 import numpy as np
 import pytest
-from test_identify import FREE, TRUE, Y0, T, _log, _x
 
 from kitejax.identify._fit import FitRecord, fit
 from kitejax.identify._report import write_report
@@ -20,6 +19,8 @@ from kitejax.identify._validate import (
     write_validation,
 )
 from kitejax.logs._flightlog import Channel, FlightLog
+
+from .test_identify import FREE, TRUE, Y0, T, _log, _x
 
 
 def _v(t):  # closed form of the test system's velocity (c0 = 1, c1 = -0.2, v0 = 2)

@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_measurement import SYSTEM, Y0
 
 from kitejax._toml import ConfigError, loads_toml
 from kitejax.cli._main import main
@@ -22,6 +21,8 @@ from kitejax.identify._virtual import (
 )
 from kitejax.logs._channel_map import load_log
 from kitejax.systems._base import AbstractSystem, ParamRef
+
+from .test_measurement import SYSTEM, Y0
 
 SENSORS = """\
 presets = ["gnss-10hz", "imu-100hz"]
