@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -359,13 +360,9 @@ def equation_error_values(
         sols = []
         lhs, rhs = [], []
         for ts, ys, yd, c in zip(ts_all, ys_all, yd_all, ctl, strict=True):
-            w0 = system.get_parameters(lin)
-
-            def field(w, t, y, c=c):
-                return system.with_parameters(lin, w).vector_field(t, y, c)
-
-            A = np.asarray(jax.vmap(jax.jacfwd(field), in_axes=(None, 0, 0))(w0, ts, ys))
-            b = np.asarray(jax.vmap(field, in_axes=(None, 0, 0))(0 * w0, ts, ys))
+            A, b = _affine_field(system, tuple(lin), system.get_parameters(lin),
+                                 jnp.asarray(ts), jnp.asarray(ys), c)  # fmt: skip
+            A, b = np.asarray(A), np.asarray(b)
             lhs.append((A[:, rows, :] * weights[None, :, None]).reshape(-1, len(lin)))
             rhs.append(((yd - b)[:, rows] * weights[None, :]).reshape(-1))
             sols.append((A, b))
@@ -397,6 +394,20 @@ def equation_error_values(
 # ----------------------------------------------------------------------------------------
 
 
+@eqx.filter_jit
+def _affine_field(system, names: tuple[str, ...], w, ts, ys, controls):
+    """`(A, b)`: `A = df/dw` at the parameter values `w` (N, n, p) and `b = f` with
+    them all zero (N, n), at the samples `(ts, ys)`: `y' = b + A w` where `f` is
+    affine in the parameters `names` (one compilation per system structure)."""
+
+    def field(w_, t, y):
+        return system.with_parameters(list(names), w_).vector_field(t, y, controls)
+
+    A = jax.vmap(lambda t, y: jax.jacfwd(field)(w, t, y))(ts, ys)
+    b = jax.vmap(lambda t, y: field(jnp.zeros_like(w), t, y))(ts, ys)
+    return A, b
+
+
 def equation_error_start(
     system: AbstractSystem,
     names: Sequence[str],
@@ -417,6 +428,10 @@ def equation_error_start(
     `y' = b(t, y) + A(t, y) w` with `A = df/dw` (forward mode) and `b = f(t, y; 0)`.
     Given state estimates `ys` and their derivatives `ydots` (from the data), the
     weights follow from one linear least-squares problem over all samples and rows.
+    Whatever does not depend on `names` is in `b`, subtracted as known: e.g. a
+    kite's rate damping and control-unit drag ([`KiteAero.extra_wrench`][]), which are
+    not feature-matrix columns, unless `m_p`, `m_q`, `m_r`, `kcu.CdA` are named too
+    (they enter linearly, so they are then estimated with the weights).
 
     **Arguments:**
 
@@ -437,16 +452,12 @@ def equation_error_start(
             f"{ys.shape}, {ydots.shape}"
         )
     w0 = system.get_parameters(names)
-
-    def field(w, t, y):
-        return system.with_parameters(names, w).vector_field(t, y, controls)
-
-    A = jax.vmap(lambda t, y: jax.jacfwd(field)(w0, t, y))(ts, ys)  # (N, n, p)
-    b = jax.vmap(lambda t, y: field(jnp.zeros_like(w0), t, y))(ts, ys)  # (N, n)
+    A, b = _affine_field(system, tuple(names), w0, ts, ys, controls)
     if check_linear:
         w1 = w0 + 0.37 * (jnp.abs(w0) + 1.0)
-        A1 = jax.vmap(lambda t, y: jax.jacfwd(field)(w1, t, y))(ts[:5], ys[:5])
-        err = jnp.max(jnp.abs(A1 - A[:5])) / (jnp.max(jnp.abs(A[:5])) + 1e-300)
+        # the same shapes: no second compilation (the few extra samples are cheap)
+        A1, _ = _affine_field(system, tuple(names), w1, ts, ys, controls)
+        err = jnp.max(jnp.abs(A1 - A)) / (jnp.max(jnp.abs(A)) + 1e-300)
         if float(err) > 1e-6:
             raise ValueError(
                 f"equation_error_start: the vector field is not linear in {names} "

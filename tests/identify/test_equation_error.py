@@ -6,6 +6,7 @@ the truth, and the error without an attitude channel."""
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -161,3 +162,62 @@ def test_fit_from_the_equation_error_start_recovers_the_truth(drop):
     m = len(names)
     z = (res.values[:m] - true) / res.uncertainty.std_coloured[:m]
     assert np.all(np.abs(z) < 4), dict(zip(names, z, strict=True))
+
+
+# --------------------------------------------------- a KiteAero on the ground-kite
+
+
+KITE_FILE = os.path.join(ROOT, "data", "systems", "ground_kite_kitepower.toml")
+KITE_WEIGHTS = ["C_L[const]", "C_L[a1]", "C_L[d1]", "C_D[const]", "C_D[a2]", "C_D[d1]",
+                "C_z[b1]", "C_z[dd1]", "m_x[b1]", "m_x[dd1]"]  # fmt: skip
+KITE_EXTRA = ["m_p", "m_q", "m_r", "kcu.CdA"]  # the KiteAero's extra_wrench
+
+
+@pytest.fixture(scope="module")
+def kite_record():
+    """A noise-free virtual record of the ground kite (one tether segment): states
+    scattered about the bundled file's start (flow angles, rates and both controls
+    varied), their derivatives from the true system (rate damping and KCU drag on)."""
+    from kitejax._toml import loads_toml
+
+    with open(KITE_FILE) as f:
+        text = f.read().replace("n_segments = 10", "n_segments = 1")
+    case = kj.load_ground_kite_case(loads_toml(text, "ground_kite.toml"))
+    s, y0 = case.system, np.asarray(case.y0)
+    rng = np.random.default_rng(11)
+    n = 24
+    ts = 0.1 * np.arange(n)
+    ctl = kj.ControlSchedule(ts, 0.22 + 0.08 * np.sin(2.1 * ts), 0.2 * np.cos(1.3 * ts))
+    ys = np.tile(y0, (n, 1))
+    rot = jax.vmap(kj.quat_from_rotation_vector)(0.05 * rng.normal(size=(n, 3)))
+    ys[:, 3:7] = np.asarray(jax.vmap(kj.quat_multiply, (None, 0))(y0[3:7], rot))
+    ys[:, 7:10] += 2.0 * rng.normal(size=(n, 3))
+    ys[:, 10:13] += 0.2 * rng.normal(size=(n, 3))
+    yd = np.asarray(jax.jit(jax.vmap(lambda t, y: s.vector_field(t, y, ctl)))(ts, ys))
+    assert np.all(np.asarray(s.get_parameters(KITE_EXTRA)) != 0.0)
+    return s, ts, ys, yd, ctl
+
+
+@pytest.mark.slow  # ~35 s wall at load 7 (~17 s CPU): the ground kite's Jacobian compile
+def test_equation_error_start_on_a_kite_subtracts_damping_and_kcu_drag(kite_record):
+    # Rate damping and the KCU's drag are not feature-matrix columns but are in the
+    # vector field: with their values known, the weights come out exact (noise-free),
+    # from a start 30 % off; with them dropped (zero), the estimates are biased.
+    s, ts, ys, yd, ctl = kite_record
+    true = np.asarray(s.get_parameters(KITE_WEIGHTS))
+    start = s.with_parameters(KITE_WEIGHTS, jnp.asarray(1.3 * true + 0.1))
+    est = kj.equation_error_start(start, KITE_WEIGHTS, ts, ys, yd, controls=ctl)
+    np.testing.assert_allclose(est, true, rtol=1e-8, atol=1e-8)
+    no_extra = start.with_parameters(KITE_EXTRA, jnp.zeros(4))
+    biased = kj.equation_error_start(no_extra, KITE_WEIGHTS, ts, ys, yd, controls=ctl)
+    assert np.max(np.abs(biased - true)) > 1e-3
+
+
+@pytest.mark.slow  # ~17 s more (a second compilation, with the four extra parameters)
+def test_equation_error_start_on_a_kite_fits_damping_and_kcu_drag_too(kite_record):
+    s, ts, ys, yd, ctl = kite_record
+    names = KITE_WEIGHTS + KITE_EXTRA
+    true = np.asarray(s.get_parameters(names))
+    start = s.with_parameters(names, jnp.asarray(1.3 * true + 0.1))
+    est = kj.equation_error_start(start, names, ts, ys, yd, controls=ctl)
+    np.testing.assert_allclose(est, true, rtol=1e-8, atol=1e-8)

@@ -627,6 +627,42 @@ def test_kite_wrench_is_the_linear_coefficient_part_plus_the_known_extra():
         np.testing.assert_array_equal(z, 0.0)
 
 
+def test_kite_weights_from_measured_wrenches_less_the_extra_wrench():
+    # Equation error at the model level: the "measured" wrenches of a kite at
+    # scattered flows, less its known extra wrench (rate damping, KCU drag), are
+    # linear in the weights through feature_matrix; least squares recovers them
+    # (noise-free), and misses them if the extra wrench is not subtracted.
+    m = _kite()
+    rng = np.random.default_rng(5)
+    n = 30
+    v_O = np.array([4.0, 19.0, 1.5]) + rng.normal(scale=2.0, size=(n, 3))
+    om = rng.normal(scale=0.3, size=(n, 3))
+    d, dd = 0.2 + 0.1 * rng.random(n), rng.normal(scale=0.2, size=n)
+    r_D, S, L, rho = np.asarray(m.r_D), 19.75, float(m.L), 1.1
+
+    @jax.jit
+    def rows(v, w, d_, dd_):
+        F, M = m.wrench(v, w, rho, d_, dd_)
+        Fx, Mx = m.extra_wrench(v, w, rho, d_, dd_)
+        v_D = v + jnp.cross(w, r_D)
+        q = 0.5 * rho * v_D @ v_D
+        Phi = m.feature_matrix(v_D, d_, dd_)
+        A_F = -q * S * Phi[:3]  # F = A_F w, M = r_D x F + q S L Phi[3:] w
+        A_M = jnp.cross(r_D, A_F.T).T + q * S * L * Phi[3:]
+        return (
+            jnp.concatenate([A_F, A_M]),
+            jnp.concatenate([F, M]),
+            jnp.concatenate([Fx, Mx]),
+        )
+
+    A, y, extra = (np.asarray(x) for x in jax.vmap(rows)(v_O, om, d, dd))
+    A = A.reshape(-1, A.shape[-1])
+    est = np.linalg.lstsq(A, (y - extra).reshape(-1), rcond=None)[0]
+    np.testing.assert_allclose(est, m.weight_vector(), rtol=1e-10, atol=1e-12)
+    wrong = np.linalg.lstsq(A, y.reshape(-1), rcond=None)[0]
+    assert np.max(np.abs(wrong - np.asarray(m.weight_vector()))) > 1e-3
+
+
 # ------------------------------------------------------------------- bad input
 
 
