@@ -40,7 +40,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -308,40 +308,13 @@ def fit(
         stop_at_ground=stop_at_ground,
     )
     say = _default_progress if progress is True else (progress or (lambda m: None))
-
-    free = _free_list(system, free, free_initial)
-    rs = prepare_records(system, records)
-    if opts.start == "equation-error":
-        system = _equation_error_system(system, rs, free, say)
-    resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
-    links, notes = resolve_ties(system, resolved, ties)
-    notes += initial_state_warnings(system, rs, free=free_initial)
-    for msg in notes:
+    prep = _prepare(system, records, free, ties, free_initial, opts, say)
+    for msg in prep.notes:
         warnings.warn(msg, FitWarning, stacklevel=2)
-    setup = _set_up(system, rs, resolved, links, cfg, opts)
-    progress_ = _start_noise(setup, opts, say)
-    progress_ = _horizon_stages(setup, progress_, opts, say)
-    progress_ = _outer_iterations(setup, progress_, opts, say)
-    result = _final_result(setup, progress_, opts, free)
-    # every model evaluation (simulation with its Jacobian) is one solver step
-    # (optax: plus its gradient evaluations and the final Jacobian and residual)
-    result.n_evaluations = (
-        _N_MODEL_EVALUATIONS[0]
-        - evals_start
-        + (progress_.n_eval + 2 if opts.method == "adam" else 0)
-    )
-    if opts.uncertainty:
-        from ._uncertainty import analyse
-
-        result.uncertainty = analyse(result)
-    u_std = result.uncertainty.std if result.uncertainty is not None else None
-    physical = result.extra["problem"].unknowns[: result.n_physical]
-    result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
-    result.warnings = notes + bound_notes
-    result.wall_time = time.perf_counter() - t_start
-    if opts.throw and result.status != "converged":
-        raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
-    return result
+    setup = _set_up(prep.system, prep.rs, prep.resolved, prep.links, cfg, opts)
+    progress_ = _estimate(setup, opts, say)
+    result = _final_result(setup, progress_, opts, prep.free)
+    return _finish(result, progress_, opts, prep.notes, evals_start, t_start)
 
 
 # ----------------------------------------------------------------------------------------
@@ -455,6 +428,33 @@ def _equation_error_system(system, rs: _RecordSet, free, say) -> AbstractSystem:
     if ee:
         system = system.with_parameters(list(ee), np.array(list(ee.values())))
     return system
+
+
+class _Prepared(NamedTuple):
+    """What [`_prepare`][] hands on: the `system` at the start values, the
+    `_RecordSet` `rs`, the `free` list (with the initial state for `free_initial`),
+    the `resolved` unknowns, the tie `links` and the `notes` to warn about."""
+
+    system: AbstractSystem
+    rs: _RecordSet
+    free: list
+    resolved: Any
+    links: Any
+    notes: list
+
+
+def _prepare(system, records, free, ties, free_initial: bool, opts, say) -> _Prepared:
+    """Stage: the free list, the record data, the equation-error start values
+    (optional), the unknowns and their ties, and the notes (broken ties, initial
+    states) that [`fit`][] warns about."""
+    free = _free_list(system, free, free_initial)
+    rs = prepare_records(system, records)
+    if opts.start == "equation-error":
+        system = _equation_error_system(system, rs, free, say)
+    resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
+    links, notes = resolve_ties(system, resolved, ties)
+    notes += initial_state_warnings(system, rs, free=free_initial)
+    return _Prepared(system, rs, free, resolved, links, notes)
 
 
 def _set_up(system, rs: _RecordSet, resolved, links, cfg: _SimConfig, opts) -> _Setup:
@@ -728,6 +728,14 @@ def _solve(setup: _Setup, theta, w, opts: _FitOptions, history, outer, say):
     )
 
 
+def _estimate(setup: _Setup, opts: _FitOptions, say) -> _Progress:
+    """Stage: the noise levels at the start, the growing-horizon stages (optional) and
+    the outer iterations (solver runs with noise re-estimation)."""
+    st = _start_noise(setup, opts, say)
+    st = _horizon_stages(setup, st, opts, say)
+    return _outer_iterations(setup, st, opts, say)
+
+
 def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitResult:
     """Stage: the final tests, Jacobian and result at the best iterate.
 
@@ -810,6 +818,32 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
         for u in unknowns
         if u.tied
     }
+    return result
+
+
+def _finish(result: FitResult, st: _Progress, opts: _FitOptions, notes, evals_start,
+            t_start) -> FitResult:  # fmt: skip
+    """Stage: the evaluation count, the uncertainty analysis (optional), the bound
+    flags, the warnings and the wall time; raises [`FitError`][] for `throw=True` and
+    a fit that did not converge."""
+    # every model evaluation (simulation with its Jacobian) is one solver step
+    # (optax: plus its gradient evaluations and the final Jacobian and residual)
+    result.n_evaluations = (
+        _N_MODEL_EVALUATIONS[0]
+        - evals_start
+        + (st.n_eval + 2 if opts.method == "adam" else 0)
+    )
+    if opts.uncertainty:
+        from ._uncertainty import analyse
+
+        result.uncertainty = analyse(result)
+    u_std = result.uncertainty.std if result.uncertainty is not None else None
+    physical = result.extra["problem"].unknowns[: result.n_physical]
+    result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
+    result.warnings = notes + bound_notes
+    result.wall_time = time.perf_counter() - t_start
+    if opts.throw and result.status != "converged":
+        raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
     return result
 
 
