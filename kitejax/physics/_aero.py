@@ -538,7 +538,9 @@ class AbstractLinearCanopyAero(AbstractCanopyAero):
 
 def _no_extra_wrench(v_rel_O, omega) -> tuple[Vec3, Vec3]:
     """`extra_wrench` of a pure coefficient model: zeros (of the inputs' dtype)."""
-    z = jnp.zeros((3,), dtype=jnp.result_type(v_rel_O, omega, float))
+    z = jnp.zeros(
+        (3,), dtype=jnp.result_type(jnp.asarray(v_rel_O), jnp.asarray(omega), float)
+    )
     return z, z
 
 
