@@ -595,36 +595,35 @@ def test_aero_models_override_only_abstract_methods():
                     )
 
 
-def test_kite_wrench_is_the_linear_coefficient_part_plus_the_known_extra():
-    # wrench = coefficient_wrench (F = -q S Phi[:3] w at D: linear in the weights) +
-    # extra_wrench (rate damping, KCU drag at O: independent of the weights, linear in
-    # m_p, m_q, m_r and CdA_kcu)
-    m = _kite()
+def test_kite_wrench_is_the_coefficient_part_plus_the_known_extra():
+    # wrench = coefficient_wrench (-q S C at D; linear in the weights, see below) +
+    # extra_wrench (rate damping, KCU drag at O: closed forms here)
     v_O, omega, rho, d, dd = np.array([4.0, 19.0, 1.5]), OMEGA, 1.1, 0.2, -0.1
-    F, M = m.wrench(v_O, omega, rho, d, dd)
-    Fc, Mc = m.coefficient_wrench(v_O, omega, rho, d, dd)
-    Fx, Mx = m.extra_wrench(v_O, omega, rho, d, dd)
+
+    @eqx.filter_jit
+    def parts(m):
+        args = (v_O, omega, rho, d, dd)
+        return m.wrench(*args), m.coefficient_wrench(*args), m.extra_wrench(*args)
+
+    m = _kite()
+    (F, M), (Fc, Mc), (Fx, Mx) = parts(m)
     np.testing.assert_allclose(F, Fc + Fx, rtol=1e-15)
     np.testing.assert_allclose(M, Mc + Mx, rtol=1e-15)
-    r_D = np.asarray(m.r_D)
-    v_D = v_O + np.cross(omega, r_D)
+    v_D = v_O + np.cross(omega, np.asarray(m.r_D))
     q = 0.5 * rho * v_D @ v_D
-    C = np.asarray(m.feature_matrix(v_D, d, dd)) @ np.asarray(m.weight_vector())
-    np.testing.assert_allclose(Fc, -q * 19.75 * C[:3], rtol=1e-13)
-    np.testing.assert_allclose(Mc, np.cross(r_D, Fc) + q * 19.75 * m.L * C[3:],
-                               rtol=1e-13)  # fmt: skip
-    bare = _kite(C_L={"const": 0.0}, damping=(0.0, 0.0, 0.0), cda=0.0)
-    np.testing.assert_allclose(m.extra_wrench(v_O, omega, rho, d, dd)[0],
-                               -0.5 * rho * 0.25 * np.linalg.norm(v_O) * v_O,
+    np.testing.assert_allclose(Fx, -0.5 * rho * 0.25 * np.linalg.norm(v_O) * v_O,
                                rtol=1e-14)  # fmt: skip
     np.testing.assert_allclose(
         Mx, q * 19.75 * m.L**2 * np.array([-0.3, -0.2, -0.5]) * omega
-        / (2 * np.linalg.norm(v_D)), rtol=1e-13, atol=1e-300
+        / (2 * np.linalg.norm(v_D)), rtol=1e-13
     )  # fmt: skip
-    for z in bare.extra_wrench(v_O, omega, rho, d, dd):
-        np.testing.assert_array_equal(z, 0.0)
-    for z in PolynomialAero(1.0).extra_wrench(v_O, omega, rho, d, dd):
-        np.testing.assert_array_equal(z, 0.0)
+    bare = _kite(damping=(0.0, 0.0, 0.0), cda=0.0)
+    for model in (bare, PolynomialAero(1.0, C_x={"const": 1.0})):
+        (F, M), (Fc, Mc), (Fx, Mx) = parts(model)
+        for z in (Fx, Mx):
+            np.testing.assert_array_equal(z, 0.0)
+        np.testing.assert_array_equal(F, Fc)
+        np.testing.assert_array_equal(M, Mc)
 
 
 def test_kite_weights_from_measured_wrenches_less_the_extra_wrench():
