@@ -193,7 +193,12 @@ from .identify._fit import (
     ParameterSpec,
     fit,
 )
-from .identify._profile import profile_likelihood
+from .identify._profile import (
+    format_interval,
+    interval_record,
+    profile_interval,
+    profile_likelihood,
+)
 from .identify._report import channel_metrics, fit_summary, format_table, write_report
 from .identify._uncertainty import (
     Uncertainty,

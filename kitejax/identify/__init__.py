@@ -25,6 +25,9 @@ from ._measurement import OutputMeasurement as OutputMeasurement
 from ._measurement import SpecificForce as SpecificForce
 from ._measurement import StaticPressure as StaticPressure
 from ._measurement import measurement_for as measurement_for
+from ._profile import format_interval as format_interval
+from ._profile import interval_record as interval_record
+from ._profile import profile_interval as profile_interval
 from ._profile import profile_likelihood as profile_likelihood
 from ._report import channel_metrics as channel_metrics
 from ._report import fit_summary as fit_summary
