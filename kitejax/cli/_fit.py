@@ -4,7 +4,8 @@
 
 Several LOGs make a joint fit (shared system parameters; per record initial state and
 sensor calibration, names `"...#k"`). `--validate` and `--truth` are described in
-`kitejax.cli._validation`.
+`kitejax.cli._validation`; `--profile NAME... [--profile-levels L...]` adds
+profile-likelihood intervals (see [`add_profile_arguments`][]).
 
 Defaults that work:
 
@@ -71,7 +72,13 @@ import numpy as np
 
 from .._toml import ConfigError, TomlDoc, load_toml
 
-__all__ = ["fit_command", "parse_tie", "read_fit_table", "ties_option"]
+__all__ = [
+    "add_profile_arguments",
+    "fit_command",
+    "parse_tie",
+    "read_fit_table",
+    "ties_option",
+]
 
 
 def read_fit_table(doc: TomlDoc, n_states: int) -> dict:
@@ -508,5 +515,67 @@ def fit_command(args: argparse.Namespace) -> int:
         paths.update(write_descent_summary(result, records[0], descent, out,
                                            plots=not args.no_plot))  # fmt: skip
     paths.update(after_fit(result, args, truths, held, out, inputs))
+    _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
     print(f"wrote {', '.join(sorted(paths.values()))}")
     return 0 if result.converged else 1
+
+
+# -- issue 9 (lambda_16 helper): --profile NAME... ------------------------------------
+def add_profile_arguments(p: argparse.ArgumentParser) -> None:
+    """`--profile NAME...` and `--profile-levels L...` of `kitejax fit`.
+
+    After the fit, each named free system parameter is profiled
+    ([`kitejax.profile_interval`][]: the others refitted with it held, noise levels
+    fixed at the fit's) until `delta_chi2` crosses each level on both sides; the
+    intervals go to stdout and into `fit.json` under `"profile"` (per name: estimate,
+    linearised std, per level the bounds and their distance in std, with a known
+    truth whether the interval holds it, the profile points). Levels are chi-square
+    quantiles with one degree of freedom (default 1 and 9: the one- and three-sigma
+    intervals; 3.84 for 95 %).
+    """
+    p.add_argument(
+        "--profile",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="after the fit, profile-likelihood intervals of these free system "
+        "parameters (refits with each held; written to fit.json under 'profile')",
+    )
+    p.add_argument(
+        "--profile-levels",
+        nargs="+",
+        type=float,
+        default=[1.0, 9.0],
+        metavar="DCHI2",
+        help="delta chi-square levels of the intervals (default 1 9: one and three "
+        "sigma; 3.84: 95%%)",
+    )
+
+
+def _profile_after_fit(result, args, truths, fit_json, ties, table) -> None:
+    """Profile intervals for `--profile` (printed, and added to `fit.json`)."""
+    names = getattr(args, "profile", None)
+    if not names:
+        return
+    import json
+
+    from .._atomic import atomic_write_text
+    from ..identify._profile import format_interval, interval_record, profile_interval
+    from ..identify._validate import truth_comparison
+
+    levels = sorted(getattr(args, "profile_levels", None) or [1.0, 9.0])
+    true = {r["name"]: r["truth"] for r in truth_comparison(result, truths)}
+    quiet = bool(getattr(args, "quiet", False))
+    out = {}
+    for name in names:
+        if not quiet:
+            print(f"kitejax fit: profiling {name} ...", file=sys.stderr)
+        prof = profile_interval(result, name, levels=levels, ties=ties,
+                                method=table.get("method", "lm"),
+                                max_steps=table.get("max_steps", 60))  # fmt: skip
+        print(format_interval(prof))
+        out[name] = interval_record(prof, true.get(name))
+    with open(fit_json) as f:
+        summary = json.load(f)
+    summary["profile"] = out
+    atomic_write_text(fit_json, json.dumps(summary, indent=1) + "\n")

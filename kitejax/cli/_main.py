@@ -125,6 +125,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
+    # issue 9 (lambda_16 helper): --profile NAME... (profile-likelihood intervals)
+    from ._fit import add_profile_arguments
+
+    add_profile_arguments(fi)
 
     md = sub.add_parser("make-drop", help="virtual drop test: simulate and record a log")
     md.add_argument("system", help="system file (TOML) with its initial state")

@@ -8,6 +8,8 @@ delta_chi2 crossings are found with scipy's brentq, independently of the fit. Th
 record is short and noisy enough for the profile to be skewed (three-sigma interval
 -3.11 / +3.64 Cramer-Rao standard errors), so a quadratic answer would fail."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -127,3 +129,69 @@ def test_profile_interval_rejects_bad_levels_and_names(decay_fit):
         profile_interval(res, "k", levels=(0.0,))
     with pytest.raises(ValueError, match="only system parameters"):
         profile_interval(res, "y0[0]")
+
+
+def test_fit_profile_option_adds_intervals_to_fit_json(decay_fit, tmp_path, capsys):
+    """`kitejax fit --profile NAME --profile-levels L...` parsed, and its stage after
+    the fit on the decay fit (refits share the compilation of the test above): the
+    intervals printed and added to the report's fit.json, with the truth test."""
+    import argparse
+
+    from kitejax.cli._fit import _profile_after_fit
+    from kitejax.cli._main import _build_parser
+    from kitejax.identify._report import write_report
+
+    args = _build_parser().parse_args(
+        ["fit", "log.csv", "--system", "s.toml", "--profile", "k",
+         "--profile-levels", "9", "1"]
+    )  # fmt: skip
+    assert args.profile == ["k"] and args.profile_levels == [9.0, 1.0]
+    res, _ = decay_fit
+    paths = write_report(res, str(tmp_path), plots=False)
+    truths = [{"parameters": {"k": K, "b": B}}]
+    args = argparse.Namespace(profile=["k"], profile_levels=[9.0, 1.0], quiet=True)
+    _profile_after_fit(res, args, truths, paths["fit.json"], None,
+                       {"max_steps": 30})  # fmt: skip
+    assert "k: delta_chi2 < 9:" in capsys.readouterr().out
+    d = json.loads((tmp_path / "fit.json").read_text())
+    assert {p["name"] for p in d["parameters"]} == {"k", "b", "y0[0]"}  # kept
+    prof = d["profile"]["k"]
+    assert set(prof["levels"]) == {"1", "9"} and prof["truth"] == K
+    nine = prof["levels"]["9"]
+    # measured: -3.11 / +3.64 standard errors (the closed-form test above)
+    assert nine["z_lower"] == pytest.approx(-3.11, abs=0.02), nine
+    assert nine["z_upper"] == pytest.approx(3.64, abs=0.02), nine
+    assert nine["holds_truth"] is (nine["lower"] <= K <= nine["upper"])
+    assert prof["profile_std"][0] < prof["profile_std"][1]
+
+
+@pytest.mark.slow  # 30 s CPU: the planar fit and its refits, compiled from cold
+def test_cli_fit_profile_writes_intervals_into_fit_json(tmp_path, capsys):
+    """`kitejax fit --profile C_T` on the bundled planar record: the one-sigma profile
+    interval of the drag coefficient is in fit.json, close to +-1 linearised standard
+    error (a short record on which the cost is nearly quadratic in C_T) and printed."""
+    from test_report_cli import PLANAR, _planar_case
+
+    from kitejax.cli._main import main
+
+    sysfile = _planar_case(
+        tmp_path,
+        '[fit]\nfree = ["C_T", "omega.bias[0]"]\nt1 = 0.6\nmax_steps = 30\n',
+    )
+    out = tmp_path / "out"
+    code = main(["fit", PLANAR, "--system", sysfile, "--out", str(out), "--quiet",
+                 "--no-plot", "--profile", "C_T", "--profile-levels", "1"])  # fmt: skip
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "C_T: delta_chi2 < 1:" in captured.out
+    d = json.loads((out / "fit.json").read_text())
+    prof = d["profile"]["C_T"]
+    est = {p["name"]: p for p in d["parameters"]}["C_T"]["value"]
+    assert prof["estimate"] == pytest.approx(est)
+    row = prof["levels"]["1"]
+    assert row["lower"] < est < row["upper"]
+    assert row["z_lower"] == pytest.approx(-1.0, abs=0.1), row
+    assert row["z_upper"] == pytest.approx(1.0, abs=0.1), row
+    assert isinstance(row["holds_truth"], bool) and "truth" in prof
+    for p in prof["points"]:
+        assert p["status"] == "converged", p
