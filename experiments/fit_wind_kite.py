@@ -8,10 +8,15 @@ at each koush 50 Hz; made with `kitejax make-drop`) is fitted from the design va
 `data/virtual/wind_kite/design.toml` (each free parameter 5-15 % off the truth): the
 main parachute's lambda_ij, C_x[const], C_y[const], m_z[const], the side-force weight
 C_z[b1] and the braking parachute's C_T[const]. Every estimate is compared with
-`truth.json` (z = (estimate - truth) / standard error).
+`truth.json` (z = (estimate - truth) / standard error). The parameters named by
+`--profile` (default lambda_16, the one whose linearised standard error is in doubt:
+see the README's profile section) are also profiled (`kj.profile_interval`, the
+other seventeen refitted with it held) to their delta chi-square = 1 and 9 crossings:
+the one- and three-sigma intervals that do not assume the cost quadratic.
 
-Usage: `python experiments/fit_wind_kite.py [--out DIR] [--t1 T]`; writes the fit
-report and `recovery.json` under `experiments/out/fit_wind_kite/` and prints the folder.
+Usage: `python experiments/fit_wind_kite.py [--out DIR] [--t1 T] [--profile NAME...]`;
+writes the fit report and `recovery.json` under `experiments/out/fit_wind_kite/` and
+prints the folder.
 The same fit from the command line:
 
     kitejax fit data/virtual/wind_kite --system data/virtual/wind_kite/design.toml \\
@@ -39,11 +44,21 @@ AERO = ["C_x[const]", "C_y[const]", "m_z[const]", "C_z[b1]", "C_z[dd1]", "bp.C_T
 FREE = LAMBDAS + AERO
 
 
-def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True, **fit_kw):
-    """Fit `free` from the design values; returns the recovery summary (a dict)."""
-    truth = json.loads((DATA / "truth.json").read_text())
-    case = kj.load_tethered_case(str(DATA / "design.toml"))
-    log = kj.load_log(str(DATA))
+PROFILE = ("lambda_16",)
+RECORDS = ("wind_kite", "wind_kite_yaw")
+
+
+def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True,
+        profile=PROFILE, record="wind_kite", **fit_kw):  # fmt: skip
+    """Fit `free` from the design values, then profile the names in `profile`;
+    returns the recovery summary (a dict; `profile`: per name its
+    `kj.interval_record`; per parameter `within_3se`: the truth in the three-sigma
+    profile interval for a profiled one, else |z| <= 3). `record`: the folder under
+    `data/virtual/` (`wind_kite`, or the yaw-excited `wind_kite_yaw`)."""
+    data = DATA.parent / record
+    truth = json.loads((data / "truth.json").read_text())
+    case = kj.load_tethered_case(str(data / "design.toml"))
+    log = kj.load_log(str(data))
     if t1 is not None:
         log = log.restrict(0.0, t1)
     record = kj.FitRecord(log=log, y0=case.y0, controls=case.controls, t1=t1)
@@ -60,10 +75,19 @@ def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True, **f
         rows.append(dict(name=n, start=float(start[i]), estimate=est, truth=tv, std=se,
                          std_coloured=se_c, z=(est - tv) / se,
                          z_coloured=(est - tv) / se_c))  # fmt: skip
+    profiles, t, c = {}, time.perf_counter(), time.process_time()
+    for name in profile:
+        prof = kj.profile_interval(res, name, levels=(1.0, 9.0), progress=progress)
+        profiles[name] = kj.interval_record(prof, truth["parameters"][name])
+    for r in rows:
+        r["within_3se"] = (profiles[r["name"]]["levels"]["9"]["holds_truth"]
+                           if r["name"] in profiles else abs(r["z"]) <= 3.0)  # fmt: skip
     worst = max(rows, key=lambda r: abs(r["z"]))
     summary = dict(
+        profile=profiles, profile_wall_s=time.perf_counter() - t,
+        profile_cpu_s=time.process_time() - c,
         status=res.status, iterations=int(res.n_iterations), wall_s=wall, cpu_s=cpu,
-        t1=t1, worst=worst["name"], worst_z=worst["z"],
+        record=record, t1=t1, worst=worst["name"], worst_z=worst["z"],
         worst_z_coloured=max(abs(r["z_coloured"]) for r in rows),
         warnings=list(res.warnings) + list(res.uncertainty.warnings), parameters=rows,
     )  # fmt: skip
@@ -76,10 +100,13 @@ def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True, **f
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out", default=str(ROOT / "experiments/out/fit_wind_kite"))
+    ap.add_argument("--out", default=None)
     ap.add_argument("--t1", type=float, default=None)
+    ap.add_argument("--profile", nargs="*", default=list(PROFILE))
+    ap.add_argument("--record", default="wind_kite", choices=RECORDS)
     args = ap.parse_args()
-    s = run(pathlib.Path(args.out), t1=args.t1)
+    out = args.out or str(ROOT / "experiments/out" / f"fit_{args.record}")
+    s = run(pathlib.Path(out), t1=args.t1, profile=args.profile, record=args.record)
     for r in s["parameters"]:
         print(f"{r['name']:>14} start {r['start']:10.4g} est {r['estimate']:10.4g} "
               f"truth {r['truth']:10.4g} se {r['std']:9.3g} "
@@ -88,9 +115,20 @@ def main():
         f"status {s['status']}, worst z {s['worst_z']:+.2f} ({s['worst']}), "
         f"{s['wall_s']:.0f} s wall, {s['cpu_s']:.0f} s CPU"
     )
+
+    def g(x, fmt):  # a bound the profile did not reach is None
+        return "none" if x is None else format(x, fmt)
+
+    for name, p in s["profile"].items():
+        for level, b in p["levels"].items():
+            print(f"{name} profile delta_chi2 < {level}: [{g(b['lower'], '.5g')}, "
+                  f"{g(b['upper'], '.5g')}] ({g(b['z_lower'], '+.2f')} / "
+                  f"{g(b['z_upper'], '+.2f')} std), truth {p['truth']:.5g} inside: "
+                  f"{b['holds_truth']}")  # fmt: skip
+    print(f"profiles: {s['profile_cpu_s']:.0f} s CPU")
     for w in s["warnings"]:
         print("warning:", w)
-    print(args.out)
+    print(out)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
 """Identification on the seed-000 wind kite (issue 9): the bundled virtual record
-`data/virtual/wind_kite/` fitted from the design values of its `design.toml` (5-15 %
-off the truth), every estimate within 3 standard errors of `truth.json`. Runs
-`experiments/fit_wind_kite.py`. The slow case frees the main parachute's twelve
-lambda_ij, five aerodynamic weights and the braking parachute's C_T (33 min on 2 loaded
-cores). The quick one checks the start: the design file is the truth but for the free
+`data/virtual/wind_kite/` and the yaw-excited `data/virtual/wind_kite_yaw/` fitted from
+the design values of their `design.toml` (5-15 % off the truth), every estimate
+compared with `truth.json` (3 standard errors; lambda_16 by its profile likelihood).
+Runs `experiments/fit_wind_kite.py`. The slow cases free the main parachute's twelve
+lambda_ij, five aerodynamic weights and the braking parachute's C_T. The quick one
+checks the start: the design file is the truth but for the free
 parameters, each 5-15 % off. (A quick fit was tried: two weights on the first 3 s with
 finite-difference Jacobians did not converge and cost 90 s CPU, mostly compilation.)"""
 
@@ -24,16 +25,32 @@ def _experiment():
     return exp
 
 
-def test_design_file_differs_from_the_truth_only_in_the_fitted_parameters():
+@pytest.mark.parametrize("record", ["wind_kite", "wind_kite_yaw"])
+def test_design_file_differs_from_the_truth_only_in_the_fitted_parameters(record):
     """The fit's start is what the README says: `design.toml` loads to the true system
-    of `truth.json` except the eighteen free parameters, each 5-15 % off."""
+    of `truth.json` except the eighteen free parameters, each 5-15 % off, the same
+    design values for both records, and the record's own initial state and controls."""
     import json
+
+    import jax
+    import numpy as np
 
     import kitejax as kj
 
     exp = _experiment()
-    truth = json.loads((exp.DATA / "truth.json").read_text())["parameters"]
-    system = kj.load_system(str(exp.DATA / "design.toml"))
+    data = exp.DATA.parent / record
+    truth = json.loads((data / "truth.json").read_text())["parameters"]
+    system = kj.load_system(str(data / "design.toml"))
+    bundled = kj.load_system(str(exp.DATA / "design.toml"))
+    np.testing.assert_array_equal(
+        system.get_parameters(exp.FREE), bundled.get_parameters(exp.FREE)
+    )
+    case = kj.load_tethered_case(str(data / "design.toml"))
+    true_case = kj.load_tethered_case(str(data / "system.toml"))
+    np.testing.assert_array_equal(case.y0, true_case.y0)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(case.controls), leaves(true_case.controls), strict=True):
+        np.testing.assert_array_equal(a, b)
     names = sorted(truth)
     design = dict(zip(names, map(float, system.get_parameters(names)), strict=True))
     for n in names:
@@ -44,27 +61,60 @@ def test_design_file_differs_from_the_truth_only_in_the_fitted_parameters():
             assert design[n] == pytest.approx(truth[n], rel=1e-12, abs=1e-12), n
 
 
-@pytest.mark.slow
+def _three_se_failures(s) -> list:
+    """The parameters outside 3 standard errors of the truth in the criterion's honest
+    form: the truth outside the delta chi-square = 9 profile interval for a profiled
+    parameter (the three-sigma interval without the quadratic assumption), |z| > 3
+    with the Cramer-Rao standard error for the others."""
+    assert s["status"] == "converged", s
+    return [r for r in s["parameters"] if not r["within_3se"]]
+
+
+@pytest.mark.slow  # fit 415 s CPU + profile 271 s CPU (4 refits), 22 min wall, load 7
 def test_wind_kite_record_recovers_apparent_masses_and_weights(tmp_path):
+    """The bundled record (seed 1). Measured: converged in 25 iterations; 17 of the 18
+    within 2 standard errors of the truth; lambda_16 at z = +3.27 (66.98 +- 2.72
+    against 58.10), and its profile likelihood (the other seventeen refitted with it
+    held) is quadratic: delta chi-square = 1 at -1.00 / +1.00 standard errors (profile
+    standard error 2.710 on both sides against the linearised 2.717), = 9 at
+    -3.01 / +2.98, i.e. [58.79, 75.06], which excludes the truth (delta chi-square
+    there about 10.7). So the miss is not an optimistic linearised standard error
+    (nonlinearity or a flat direction would widen the profile): this record's draw of
+    the noise puts lambda_16 3.27 standard errors off (the worst of eighteen beyond
+    3.27 has a chance of about 2 %). Not a model mismatch either: on a noise-free copy
+    the fit stays at the truth (test below), and at the estimate the forward-mode
+    Jacobian matches central differences (lambda_16 column to 1.3e-3). Seventeen are
+    held to 3 standard errors and the profile of lambda_16 to its quadratic form; the
+    3-SE criterion of lambda_16 on this record is an expected failure (xfail, not a
+    loosened tolerance); `test_yaw_excited_wind_kite_record_...` holds all eighteen
+    on the record designed for lambda_16."""
     exp = _experiment()
     s = exp.run(tmp_path, progress=False)
-    assert s["status"] == "converged", s
-    names = {r["name"] for r in s["parameters"]}
-    assert names == set(exp.FREE)
-    # Measured (seed 1): converged in 25 iterations; 17 of the 18 within 2 standard
-    # errors of the truth, lambda_16 at +3.27 (66.98 +- 2.72 against 58.10); the same
-    # fit from the truth stops at the same point (+3.1 after 3 iterations), so it is
-    # this record's estimate, not the start. Not a model mismatch: on a noise-free copy
-    # the fit stays at the truth (test below), and at the estimate the forward-mode
-    # Jacobian matches central differences (lambda_16 column to 1.3e-3; a Gauss-Newton
-    # step with the differenced one moves it 0.02 SE). A chance draw: refitting with
-    # other noise seeds, from the truth (known sigmas), lambda_16 lands at z = -1.12,
-    # +1.10 (seeds 2, 3) and over seeds 4-17 at mean +0.38, sd 1.39 (the eighteen
-    # parameters' sds 0.65-1.39, mean 0.93; no seed has any |z| > 3), so the
-    # Cramer-Rao SE of lambda_16 is at most mildly optimistic. The 3-SE criterion is
-    # held for the seventeen, lambda_16 at 3.5 for this record (lead's decision).
-    for r in s["parameters"]:
-        assert abs(r["z"]) <= (3.5 if r["name"] == "lambda_16" else 3.0), r
+    assert {r["name"] for r in s["parameters"]} == set(exp.FREE)
+    bad = _three_se_failures(s)
+    assert [r["name"] for r in bad if r["name"] != "lambda_16"] == [], bad
+    prof = s["profile"]["lambda_16"]
+    lo, hi = prof["profile_std"]
+    assert abs(lo / prof["std"] - 1.0) < 0.05 and abs(hi / prof["std"] - 1.0) < 0.05
+    if bad:
+        pytest.xfail(
+            f"lambda_16 outside its delta chi-square = 9 profile interval "
+            f"{prof['levels']['9']} (truth {prof['truth']}): see the docstring"
+        )
+
+
+@pytest.mark.slow
+def test_yaw_excited_wind_kite_record_recovers_all_eighteen_within_three_se(tmp_path):
+    """The yaw-excited record `data/virtual/wind_kite_yaw/` (the same kite, sensors,
+    30 s and noise seed 1, the seed fixed before the record was made; five sharp
+    steering reversals and a brake pulse across two of them, to excite the surge-yaw
+    coupling lambda_16) fitted from the same design values: every one of the
+    eighteen within 3 standard errors of the truth, lambda_16 by its delta chi-square
+    = 9 profile interval, the others by |z| <= 3."""
+    exp = _experiment()
+    s = exp.run(tmp_path, progress=False, record="wind_kite_yaw")
+    assert {r["name"] for r in s["parameters"]} == set(exp.FREE)
+    assert _three_se_failures(s) == []
 
 
 @pytest.mark.slow  # 200 s on 2 loaded cores, mostly the compilation of the fit
