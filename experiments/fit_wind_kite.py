@@ -12,7 +12,9 @@ C_z[b1] and the braking parachute's C_T[const]. Every estimate is compared with
 `--profile` (default lambda_16, the one whose linearised standard error is in doubt:
 see the README's profile section) are also profiled (`kj.profile_interval`, the
 other seventeen refitted with it held) to their delta chi-square = 1 and 9 crossings:
-the one- and three-sigma intervals that do not assume the cost quadratic.
+the one- and three-sigma intervals that do not assume the cost quadratic. The summary
+also tests the eighteen deviations together (`joint_chi2`, chi-square with eighteen
+degrees of freedom with the Cramer-Rao covariance, and its `joint_p`).
 
 Usage: `python experiments/fit_wind_kite.py [--out DIR] [--t1 T] [--profile NAME...]`;
 writes the fit report and `recovery.json` under `experiments/out/fit_wind_kite/` and
@@ -31,6 +33,8 @@ import pathlib
 import time
 
 import jax
+import numpy as np
+from scipy.stats import chi2
 
 jax.config.update("jax_enable_x64", True)
 
@@ -61,9 +65,9 @@ def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True,
     log = kj.load_log(str(data))
     if t1 is not None:
         log = log.restrict(0.0, t1)
-    record = kj.FitRecord(log=log, y0=case.y0, controls=case.controls, t1=t1)
+    rec = kj.FitRecord(log=log, y0=case.y0, controls=case.controls, t1=t1)
     t, c = time.perf_counter(), time.process_time()
-    res = kj.fit(case.system, record, list(free), progress=progress, **fit_kw)
+    res = kj.fit(case.system, rec, list(free), progress=progress, **fit_kw)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
     start = case.system.get_parameters(list(free))
     rows = []
@@ -83,7 +87,9 @@ def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True,
         r["within_3se"] = (profiles[r["name"]]["levels"]["9"]["holds_truth"]
                            if r["name"] in profiles else abs(r["z"]) <= 3.0)  # fmt: skip
     worst = max(rows, key=lambda r: abs(r["z"]))
+    joint = _joint_chi2(res, [r["truth"] for r in rows])
     summary = dict(
+        joint_chi2=joint, joint_p=float(chi2.sf(joint, len(rows))),
         profile=profiles, profile_wall_s=time.perf_counter() - t,
         profile_cpu_s=time.process_time() - c,
         status=res.status, iterations=int(res.n_iterations), wall_s=wall, cpu_s=cpu,
@@ -96,6 +102,15 @@ def run(out: pathlib.Path, *, free=FREE, t1=None, progress=True, write=True,
         kj.write_report(res, out)
         (out / "recovery.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _joint_chi2(res, truth) -> float:
+    """The eighteen deviations together: `(est - truth)^T C^-1 (est - truth)` with the
+    Cramer-Rao covariance, chi-square with as many degrees of freedom as parameters."""
+    n = res.n_physical
+    d = np.asarray(res.values[:n], float) - np.asarray(truth, float)
+    cov = np.asarray(res.uncertainty.covariance, float)[:n, :n]
+    return float(d @ np.linalg.solve(cov, d))
 
 
 def main():
@@ -126,6 +141,8 @@ def main():
                   f"{g(b['z_upper'], '+.2f')} std), truth {p['truth']:.5g} inside: "
                   f"{b['holds_truth']}")  # fmt: skip
     print(f"profiles: {s['profile_cpu_s']:.0f} s CPU")
+    print(f"all {len(s['parameters'])} together: chi2 {s['joint_chi2']:.2f}, "
+          f"p {s['joint_p']:.3f}")  # fmt: skip
     for w in s["warnings"]:
         print("warning:", w)
     print(out)

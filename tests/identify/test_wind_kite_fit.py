@@ -67,27 +67,31 @@ def _three_se_failures(s) -> list:
     parameter (the three-sigma interval without the quadratic assumption), |z| > 3
     with the Cramer-Rao standard error for the others."""
     assert s["status"] == "converged", s
+    # and all eighteen deviations together: (est - truth)^T C^-1 (est - truth) is
+    # chi-square with 18 degrees of freedom; 0.0027 is the two-sided 3-sigma level
+    assert s["joint_p"] > 0.0027, (s["joint_chi2"], s["joint_p"])
     return [r for r in s["parameters"] if not r["within_3se"]]
 
 
 @pytest.mark.slow  # fit 415 s CPU + profile 271 s CPU (4 refits), 22 min wall, load 7
 def test_wind_kite_record_recovers_apparent_masses_and_weights(tmp_path):
     """The bundled record (seed 1). Measured: converged in 25 iterations; 17 of the 18
-    within 2 standard errors of the truth; lambda_16 at z = +3.27 (66.98 +- 2.72
-    against 58.10), and its profile likelihood (the other seventeen refitted with it
-    held) is quadratic: delta chi-square = 1 at -1.00 / +1.00 standard errors (profile
-    standard error 2.710 on both sides against the linearised 2.717), = 9 at
-    -3.01 / +2.98, i.e. [58.79, 75.06], which excludes the truth (delta chi-square
-    there about 10.7). So the miss is not an optimistic linearised standard error
-    (nonlinearity or a flat direction would widen the profile): this record's draw of
-    the noise puts lambda_16 3.27 standard errors off (the worst of eighteen beyond
-    3.27 has a chance of about 2 %). Not a model mismatch either: on a noise-free copy
-    the fit stays at the truth (test below), and at the estimate the forward-mode
-    Jacobian matches central differences (lambda_16 column to 1.3e-3). Seventeen are
-    held to 3 standard errors and the profile of lambda_16 to its quadratic form; the
-    3-SE criterion of lambda_16 on this record is an expected failure (xfail, not a
-    loosened tolerance); `test_yaw_excited_wind_kite_record_...` holds all eighteen
-    on the record designed for lambda_16."""
+    within 2 standard errors of the truth; lambda_16 at z = +3.27 (66.98 +- 2.72 against
+    58.10), and its profile likelihood (the other seventeen refitted with it held) is
+    quadratic: delta chi-square = 1 at -1.00 / +1.00 standard errors (profile standard
+    error 2.710 on both sides against the linearised 2.717), = 9 at -3.01 / +2.98, i.e.
+    [58.79, 75.06], which excludes the truth (delta chi-square there about 10.7). So the
+    miss is not an optimistic linearised standard error (nonlinearity or a flat direction
+    would widen the profile): this record's draw of the noise puts lambda_16 3.27 standard
+    errors off (the worst of eighteen beyond 3.27 has a chance of about 2 %), while the
+    eighteen deviations together are typical: chi-square 18.4 with 18 degrees of freedom
+    (p = 0.43). Not a model mismatch either: on a noise-free copy the fit stays at the
+    truth (test below), and at the estimate the forward-mode Jacobian matches central
+    differences (lambda_16 column to 1.3e-3). Seventeen are held to 3 standard errors and
+    the profile of lambda_16 to its quadratic form; the 3-SE criterion of lambda_16 on
+    this record is an expected failure (xfail, not a loosened tolerance);
+    `test_yaw_excited_wind_kite_record_...` holds all eighteen on the record designed for
+    lambda_16."""
     exp = _experiment()
     s = exp.run(tmp_path, progress=False)
     assert {r["name"] for r in s["parameters"]} == set(exp.FREE)
