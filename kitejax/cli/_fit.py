@@ -480,6 +480,7 @@ def fit_command(args: argparse.Namespace) -> int:
     specs = _free_specs(
         system, table, args.free or table.get("free"), args.system, free_initial
     )
+    _check_profile_names(args, specs)
     system, records, held, inputs, descent = _fit_records(
         args, system, doc, table, log_paths, loaded
     )
@@ -550,6 +551,16 @@ def add_profile_arguments(p: argparse.ArgumentParser) -> None:
         help="delta chi-square levels of the intervals (default 1 9: one and three "
         "sigma; 3.84: 95%%)",
     )
+
+
+def _check_profile_names(args, specs) -> None:
+    """`--profile` names that are not free: an error before the fit, not after it."""
+    bad = sorted(set(getattr(args, "profile", None) or ()) - {s.name for s in specs})
+    if bad:
+        raise ValueError(
+            f"--profile {' '.join(bad)}: not free in this fit (free: "
+            f"{[s.name for s in specs]})"
+        )
 
 
 def _profile_after_fit(result, args, truths, fit_json, ties, table) -> None:

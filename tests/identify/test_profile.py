@@ -146,6 +146,11 @@ def test_fit_profile_option_adds_intervals_to_fit_json(decay_fit, tmp_path, caps
          "--profile-levels", "9", "1"]
     )  # fmt: skip
     assert args.profile == ["k"] and args.profile_levels == [9.0, 1.0]
+    from kitejax.cli._fit import _check_profile_names
+    from kitejax.identify._fit import ParameterSpec
+
+    with pytest.raises(ValueError, match="--profile k: not free in this fit"):
+        _check_profile_names(args, [ParameterSpec("b")])
     res, _ = decay_fit
     paths = write_report(res, str(tmp_path), plots=False)
     truths = [{"parameters": {"k": K, "b": B}}]
