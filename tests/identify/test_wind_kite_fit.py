@@ -107,14 +107,16 @@ def test_wind_kite_record_recovers_apparent_masses_and_weights(tmp_path):
         )
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # fit 438 s CPU + profile 321 s CPU, 33 min wall at load 6-15
 def test_yaw_excited_wind_kite_record_recovers_all_eighteen_within_three_se(tmp_path):
     """The yaw-excited record `data/virtual/wind_kite_yaw/` (the same kite, sensors,
     30 s and noise seed 1, the seed fixed before the record was made; five sharp
     steering reversals and a brake pulse across two of them, to excite the surge-yaw
     coupling lambda_16) fitted from the same design values: every one of the
     eighteen within 3 standard errors of the truth, lambda_16 by its delta chi-square
-    = 9 profile interval, the others by |z| <= 3."""
+    = 9 profile interval, the others by |z| <= 3. Measured: converged in 17 iterations,
+    worst |z| 0.74 (bp.C_T[const]); lambda_16 58.02 +- 1.09 (z = -0.07), profile
+    interval [54.76, 61.32] (-2.98 / +3.01 standard errors)."""
     exp = _experiment()
     s = exp.run(tmp_path, progress=False, record="wind_kite_yaw")
     assert {r["name"] for r in s["parameters"]} == set(exp.FREE)
