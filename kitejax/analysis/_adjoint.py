@@ -68,12 +68,20 @@ def _stage_field(args, t, y, h):
     return h * system.vector_field(t, y, controls)
 
 
-def _stages(solver, args, y_a, t_a, t_b):
+def _dense_only_stage(solver) -> bool:
+    """Whether the last stage is read by the dense interpolant only (zero weight in
+    the solution, no later stage uses it: Tsit5's first-same-as-last stage)."""
+    A, b, _ = _tableau(solver)
+    return b[-1] == 0.0 and not np.any(A[:, -1])
+
+
+def _stages(solver, args, y_a, t_a, t_b, n_st=None):
     """Stage inputs `Y_i` and increments `k_i = h f(t_i, Y_i)` of one step, in a
-    `fori_loop` over the stages (one vector field in the loop body)."""
+    `fori_loop` over the stages (one vector field in the loop body); with `n_st`
+    (possibly traced) only the first `n_st` stages (the others stay zero)."""
     A, _, c = _tableau(solver)
     h = t_b - t_a
-    n_st = A.shape[0]
+    n_all = A.shape[0]
 
     def body(i, carry):
         Ys, ks = carry
@@ -81,8 +89,8 @@ def _stages(solver, args, y_a, t_a, t_b):
         k_i = _stage_field(args, t_a + jnp.asarray(c)[i] * h, y_i, h)
         return Ys.at[i].set(y_i), ks.at[i].set(k_i)
 
-    zero = jnp.zeros((n_st,) + y_a.shape, y_a.dtype)
-    return lax.fori_loop(0, n_st, body, (zero, zero))
+    zero = jnp.zeros((n_all,) + y_a.shape, y_a.dtype)
+    return lax.fori_loop(0, n_all if n_st is None else n_st, body, (zero, zero))
 
 
 def _step(solver, args, y_a, t_a, t_b):
@@ -95,20 +103,21 @@ def _step(solver, args, y_a, t_a, t_b):
     return y_b, dict(y0=y_a, y1=y_b, k=ks)
 
 
-def _step_transpose(solver, diff, static, Ys, t_a, t_b, lam, d_bar):
+def _step_transpose(solver, diff, static, Ys, t_a, t_b, lam, d_bar, n_st=None):
     """Reverse-mode sweep over the stages (inputs `Ys`) of one step: given the
     cotangent `lam` of `y_b` and `d_bar` of the dense info, `(cotangent of y_a, of
     the parameters)`. One vector-field VJP per stage, in a `fori_loop` (stages last
-    to first)."""
+    to first); with `n_st` (possibly traced) only the first `n_st` stages (the
+    others must have zero cotangents)."""
     A, b, c = _tableau(solver)
     h = t_b - t_a
     lam = lam + d_bar["y1"]
     k_bar = d_bar["k"] + jnp.asarray(b)[:, None] * lam[None, :]
-    n_st = A.shape[0]
+    n_all = A.shape[0]
 
     def body(j, carry):
         k_bar, y_bar, p_bar = carry
-        i = n_st - 1 - j
+        i = n_all - 1 - j
         _, pull = jax.vjp(
             lambda d, y: _stage_field(
                 eqx.combine(d, static), t_a + jnp.asarray(c)[i] * h, y, h
@@ -121,7 +130,9 @@ def _step_transpose(solver, diff, static, Ys, t_a, t_b, lam, d_bar):
         return k_bar, y_bar + y_i, jtu.tree_map(jnp.add, p_bar, d_i)
 
     zero = jtu.tree_map(jnp.zeros_like, diff)
-    _, y_bar, p_bar = lax.fori_loop(0, n_st, body, (k_bar, lam + d_bar["y0"], zero))
+    start = 0 if n_st is None else n_all - n_st
+    carry = (k_bar, lam + d_bar["y0"], zero)
+    _, y_bar, p_bar = lax.fori_loop(start, n_all, body, carry)
     return y_bar, p_bar
 
 
@@ -285,10 +296,17 @@ def _discrete_bwd(res, grad_obj, perturbed, vjp_arg, t0, t1, ts, solver, *rest):
         hi = jnp.searchsorted(ts, t_hi, side="right")
 
         if not last:
-            Ys, ks = _stages(solver, eqx.combine(diff, static), y_a, t_a, t_b)
+            # A stage only the interpolant reads has a zero cotangent in a step
+            # without saves: it is neither replayed nor transposed there.
+            n_st = len(_tableau(solver)[1])
+            if _dense_only_stage(solver):
+                n_st = jnp.where(hi > lo, n_st, n_st - 1)
+            Ys, ks = _stages(solver, eqx.combine(diff, static), y_a, t_a, t_b, n_st)
             dense = dict(y0=y_a, y1=y_a + jnp.asarray(_tableau(solver)[1]) @ ks, k=ks)
             d_bar = _save_cotangent(solver, t_a, t_b, dense, ts, ys_bar, lo, hi)
-            y_bar, p_bar = _step_transpose(solver, diff, static, Ys, t_a, t_b, lam, d_bar)
+            y_bar, p_bar = _step_transpose(
+                solver, diff, static, Ys, t_a, t_b, lam, d_bar, n_st
+            )
             return p_bar, y_bar
 
         def fn(d, y):

@@ -84,8 +84,8 @@ def simulate(
     ts: Float[Array, " times"] | None = None,
     controls=None,
     solver: diffrax.AbstractSolver | None = None,
-    rtol: float = 1e-8,
-    atol: float = 1e-10,
+    rtol: float | Array = 1e-8,
+    atol: float | Array = 1e-10,
     dt0: float | None = None,
     max_steps: int = 100_000,
     adjoint: Literal["recursive", "forward", "direct", "discrete"]
@@ -107,7 +107,8 @@ def simulate(
       `vector_field_explicit` + `vector_field_implicit` (`TetheredBodies`: the
       threads' tensions implicit); use it when a stiff thread holds Tsit5's step to
       its axial modes (README, tether section).
-    - `rtol`, `atol`: step-size controller tolerances.
+    - `rtol`, `atol`: step-size controller tolerances (scalars; traced, so a new
+      tolerance reuses the compiled solve).
     - `max_steps`: bound on steps (needed by reverse-mode checkpointing).
     - `adjoint`: `"recursive"` (reverse mode, default), `"forward"` (forward mode: use it
       for Jacobians with many residuals and few parameters, as in fits), `"direct"` or
@@ -129,6 +130,9 @@ def simulate(
     t0 = jnp.asarray(t0, dtype=y0.dtype)
     t1 = jnp.asarray(t1, dtype=y0.dtype)
     dt0 = None if dt0 is None else jnp.asarray(dt0, dtype=y0.dtype)
+    rtol, atol = (
+        _tolerance(v, name, y0.dtype) for v, name in ((rtol, "rtol"), (atol, "atol"))
+    )
     jump_ts = None if jump_ts is None else jnp.asarray(jump_ts, dtype=y0.dtype)
     return _simulate_jit(
         system,
@@ -146,6 +150,13 @@ def simulate(
         stop_at_ground,
         jump_ts,
     )
+
+
+def _tolerance(value, name, dtype):
+    value = jnp.asarray(value, dtype=dtype)
+    if value.shape != ():
+        raise ValueError(f"{name} must be a scalar, got shape {value.shape}")
+    return value
 
 
 # The vector field and the event take the system through `args` (no closure over it),
@@ -207,6 +218,9 @@ def _simulate_jit(
     stop_at_ground,
     jump_ts,
 ):
+    # Parameter-only work (mass matrices, their factors) once per solve: every step's
+    # derivative is then taken with respect to those arrays (AbstractSystem.prepare).
+    system = system.prepare()
     event = None
     if stop_at_ground and system.termination_height(t0, y0) is not None:
         event = diffrax.Event(_height, root_finder=optx.Newton(rtol=1e-10, atol=1e-10))

@@ -104,6 +104,16 @@ class AbstractSystem(eqx.Module):
         simulates an inadmissible system. Default: None."""
         return None
 
+    def prepare(self):
+        """This system with its parameter-only work done once: an object whose
+        `vector_field(t, y, controls)` and `termination_height(t, y)` are this
+        system's (the same values), with quantities that depend on the parameters
+        alone (mass matrices, their factors) computed ahead. `simulate` calls it once
+        per solve, inside its jit, so that every step's derivatives are taken with
+        respect to those few arrays and the chain to the named parameters is applied
+        once per solve, not once per stage. Default: the system itself."""
+        return self
+
     def attitude_slice(self) -> slice | None:
         """Where the attitude quaternion `[q0, q1, q2, q3]` (body to NED, scalar first)
         sits in the state vector, or None. Fits free the initial attitude as a

@@ -26,8 +26,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ..physics._aero import AbstractCanopyAero, seed_angles, smooth_sideslip
 from ..physics._atmosphere import AbstractAtmosphere, ConstantDensity
-from ..physics._bodies import STATE_LABELS, ApparentMass, MassProperties, check_spd
-from ..physics._bodies import kirchhoff_accelerations as _kirchhoff
+from ..physics._bodies import (
+    STATE_LABELS,
+    ApparentMass,
+    MassProperties,
+    check_spd,
+    kirchhoff_rhs,
+)
 from ..physics._frames import (
     euler321_from_quat,
     quat_from_euler321,
@@ -39,7 +44,7 @@ from ..physics._frames import (
 from ..physics._wind import AbstractWind, NoWind
 from ._base import AbstractSystem, ParamRef
 
-__all__ = ["CanopyPayload", "canopy_initial_state"]
+__all__ = ["CanopyPayload", "PreparedCanopyPayload", "canopy_initial_state"]
 
 STATE_NAMES = (
     "x_N (m)",
@@ -201,53 +206,33 @@ class CanopyPayload(AbstractSystem):
         """The total generalised mass matrix `M_RB + Lambda` about the koush."""
         return self.body.matrix() + self.apparent_mass.matrix()
 
-    def _evaluate(self, t, y, controls):
-        pos, q, nu = y[:3], y[3:7], y[7:13]
-        v, w = nu[:3], nu[3:]
-        qn = q / jnp.linalg.norm(q)
-        R = quat_to_dcm(qn)
-        h = -pos[2]
-        W = self.wind.velocity(h)
-        dWdh = self.wind.gradient(h)
-        w_b = R.T @ W
-        vel_ned = R @ v
-        h_dot = -vel_ned[2]
-        w_b_dot = -jnp.cross(w, w_b) + (R.T @ dWdh) * h_dot
-        rho = self.atmosphere.density(h)
-        if controls is None:
-            ctrl = jnp.zeros(2, y.dtype)
-        else:
-            ctrl = jnp.asarray(controls(t), y.dtype)
-        v_rel = v - w_b
-        F_a, M_a = self.aero.wrench(v_rel, w, rho, ctrl[0], ctrl[1])
-        g_b = R.T @ jnp.array([0.0, 0.0, 1.0], y.dtype) * self.g
-        m = self.body.mass
-        F_g = m * g_b
-        M_g = jnp.cross(self.body.r_c, F_g)
-        tau = jnp.concatenate([F_a + F_g, M_a + M_g])
-        nu_dot = _kirchhoff(
-            self.body.matrix(), self.apparent_mass.matrix(), nu, w_b, w_b_dot, tau
-        )
-        q_dot = quat_kinematics(q, w, self.k_stab)
-        return dict(
-            R=R,
-            qn=qn,
-            h=h,
-            rho=rho,
-            ctrl=ctrl,
-            v_rel=v_rel,
-            w_b=w_b,
-            vel_ned=vel_ned,
-            F_a=F_a,
-            M_a=M_a,
-            g_b=g_b,
-            nu_dot=nu_dot,
-            q_dot=q_dot,
+    def prepare(self) -> PreparedCanopyPayload:
+        """The vector field with its parameter-only quantities computed once: the
+        rigid and apparent mass matrices and the Cholesky factor of their sum
+        ([`PreparedCanopyPayload`][]; the same values, bit for bit)."""
+        M_RB = self.body.matrix()
+        Lam = self.apparent_mass.matrix()
+        # Cholesky: the total matrix is SPD for a physical body (checked at
+        # construction); the same factor `kirchhoff_accelerations` computes.
+        chol, _ = jax.scipy.linalg.cho_factor(M_RB + Lam, lower=True)
+        return PreparedCanopyPayload(
+            M_RB=M_RB,
+            Lam=Lam,
+            chol=chol,
+            mass=self.body.mass,
+            r_c=self.body.r_c,
+            g=self.g,
+            aero=self.aero,
+            atmosphere=self.atmosphere,
+            wind=self.wind,
+            k_stab=self.k_stab,
         )
 
+    def _evaluate(self, t, y, controls):
+        return self.prepare().evaluate(t, y, controls)
+
     def vector_field(self, t, y, controls):
-        e = self._evaluate(t, y, controls)
-        return jnp.concatenate([e["vel_ned"], e["q_dot"], e["nu_dot"]])
+        return self.prepare().vector_field(t, y, controls)
 
     def outputs(self, t, y, controls) -> dict[str, Array]:
         """Derived outputs at one instant.
@@ -318,3 +303,83 @@ class CanopyPayload(AbstractSystem):
         refs.update(self.wind.parameter_refs(lambda s: s.wind, prefix="wind."))
         refs["g"] = ParamRef(lambda s: s.g)
         return refs
+
+
+class PreparedCanopyPayload(eqx.Module):
+    """[`CanopyPayload`][]'s vector field with the parameter-only quantities computed
+    ahead ([`CanopyPayload.prepare`][]; `simulate` builds one per solve). Only the
+    arrays the vector field reads are leaves, so a derivative of one step is taken
+    with respect to them (three 6x6 matrices instead of the mass, inertia and 21
+    apparent masses through their assembly and factorisation).
+
+    **Arguments:**
+
+    - `M_RB`, `Lam`: the rigid and apparent mass matrices about O.
+    - `chol`: lower Cholesky factor of `M_RB + Lam`.
+    - `mass`, `r_c`, `g`: mass, centre of mass and gravity (for the weight).
+    - `aero`, `atmosphere`, `wind`, `k_stab`: as in [`CanopyPayload`][].
+    """
+
+    M_RB: Float[Array, "6 6"]
+    Lam: Float[Array, "6 6"]
+    chol: Float[Array, "6 6"]
+    mass: Float[Array, ""]
+    r_c: Float[Array, " 3"]
+    g: Float[Array, ""]
+    aero: AbstractCanopyAero
+    atmosphere: AbstractAtmosphere
+    wind: AbstractWind
+    k_stab: float = eqx.field(static=True)
+
+    def evaluate(self, t, y, controls) -> dict[str, Array]:
+        """The intermediate quantities of the vector field at one instant (a dict:
+        `R`, `qn`, `h`, `rho`, `ctrl`, `v_rel`, `w_b`, `vel_ned`, `F_a`, `M_a`,
+        `g_b`, `nu_dot`, `q_dot`)."""
+        pos, q, nu = y[:3], y[3:7], y[7:13]
+        v, w = nu[:3], nu[3:]
+        qn = q / jnp.linalg.norm(q)
+        R = quat_to_dcm(qn)
+        h = -pos[2]
+        W = self.wind.velocity(h)
+        dWdh = self.wind.gradient(h)
+        w_b = R.T @ W
+        vel_ned = R @ v
+        h_dot = -vel_ned[2]
+        w_b_dot = -jnp.cross(w, w_b) + (R.T @ dWdh) * h_dot
+        rho = self.atmosphere.density(h)
+        if controls is None:
+            ctrl = jnp.zeros(2, y.dtype)
+        else:
+            ctrl = jnp.asarray(controls(t), y.dtype)
+        v_rel = v - w_b
+        F_a, M_a = self.aero.wrench(v_rel, w, rho, ctrl[0], ctrl[1])
+        g_b = R.T @ jnp.array([0.0, 0.0, 1.0], y.dtype) * self.g
+        F_g = self.mass * g_b
+        M_g = jnp.cross(self.r_c, F_g)
+        tau = jnp.concatenate([F_a + F_g, M_a + M_g])
+        rhs = kirchhoff_rhs(self.M_RB, self.Lam, nu, w_b, w_b_dot, tau)
+        nu_dot = jax.scipy.linalg.cho_solve((self.chol, True), rhs)
+        q_dot = quat_kinematics(q, w, self.k_stab)
+        return dict(
+            R=R,
+            qn=qn,
+            h=h,
+            rho=rho,
+            ctrl=ctrl,
+            v_rel=v_rel,
+            w_b=w_b,
+            vel_ned=vel_ned,
+            F_a=F_a,
+            M_a=M_a,
+            g_b=g_b,
+            nu_dot=nu_dot,
+            q_dot=q_dot,
+        )
+
+    def vector_field(self, t, y, controls):
+        """`dy/dt`, as [`CanopyPayload.vector_field`][]."""
+        e = self.evaluate(t, y, controls)
+        return jnp.concatenate([e["vel_ned"], e["q_dot"], e["nu_dot"]])
+
+    def termination_height(self, t, y):
+        return -y[2]

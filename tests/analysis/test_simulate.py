@@ -4,6 +4,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import kitejax as kj
 
@@ -97,3 +98,25 @@ def test_new_parameter_values_and_times_reuse_one_compilation():
         traj = kj.simulate(sysm, y0 * k, 0.0, t1, ts=ts * t1 / 5.0)
         assert bool(traj.success)
     assert _simulate_jit._cached._cache_size() == before
+
+
+@pytest.mark.parametrize(
+    "adjoint", ["recursive", pytest.param("discrete", marks=pytest.mark.slow)]
+)
+def test_new_tolerances_reuse_one_compilation(adjoint):
+    """`rtol`/`atol` are traced: new values hit the compiled solve (diffrax's
+    recursive and kitejax's discrete adjoint paths alike), and they still act."""
+    from kitejax.analysis._simulate import _simulate_jit
+
+    y0 = jnp.array([100.0, 0.0])
+    sysm = _LinearDragFall(k=jnp.array(0.5), g=jnp.array(9.81))
+    kj.simulate(sysm, y0, 0.0, 5.0, rtol=1e-4, atol=1e-6, adjoint=adjoint)
+    before = _simulate_jit._cached._cache_size()
+    steps = [
+        int(kj.simulate(sysm, y0, 0.0, 5.0, rtol=r, atol=a, adjoint=adjoint).num_steps)
+        for r, a in [(1e-6, 1e-8), (1e-10, 1e-12), (jnp.array(1e-8), 1e-10)]
+    ]
+    assert _simulate_jit._cached._cache_size() == before
+    assert steps[0] < steps[2] < steps[1]  # tighter tolerances, more steps
+    with pytest.raises(ValueError, match="rtol must be a scalar"):
+        kj.simulate(sysm, y0, 0.0, 5.0, rtol=jnp.array([1e-6, 1e-6]))
