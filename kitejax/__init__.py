@@ -132,7 +132,11 @@ from .physics._payload import (
     point_mass_inertia,
     rigid_payload,
 )
-from .systems._canopy import CanopyPayload, canopy_initial_state
+from .systems._canopy import (
+    CanopyPayload,
+    PreparedCanopyPayload,  # issue 11: CanopyPayload.prepare()
+    canopy_initial_state,
+)
 
 # --- identification ---
 # data and measurement

@@ -7,6 +7,7 @@ The planar parachute-load system of the 1964 report with its stability analysis,
 from ._base import AbstractSystem as AbstractSystem
 from ._base import ParamRef as ParamRef
 from ._canopy import CanopyPayload as CanopyPayload
+from ._canopy import PreparedCanopyPayload as PreparedCanopyPayload  # issue 11
 from ._canopy import canopy_initial_state as canopy_initial_state
 
 # point-mass descent (issue 13)

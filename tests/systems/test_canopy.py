@@ -858,3 +858,42 @@ def test_bad_inputs():
     s_bad = SYS.with_parameters(["lambda_22"], jnp.array([-200.0]))
     tr = sim_main(s_bad, Y_GLIDE, CTRL0, jnp.linspace(0.0, 1.0, 41))
     assert not bool(tr.success)
+
+
+def test_prepared_vector_field_is_bit_identical():
+    """`prepare()` (what `simulate` integrates) holds the mass matrices and the factor
+    of their sum and gives the same rates, bit for bit, as Kirchhoff's equations with
+    the factor computed in place (`kirchhoff_accelerations`), under jit."""
+    root = __import__("pathlib").Path(__file__).resolve().parents[2]
+    system = kj.load_system(root / "data/systems/canopy_payload.toml")
+    ctrl = ControlSchedule([0.0, 10.0], [0.1, 0.3], [0.0, 0.05])
+    prep = system.prepare()
+    assert isinstance(prep, kj.PreparedCanopyPayload)
+    np.testing.assert_array_equal(prep.M_RB, system.body.matrix())
+    np.testing.assert_array_equal(prep.Lam, system.apparent_mass.matrix())
+    rng = np.random.default_rng(3)
+
+    @jax.jit
+    def both(s, t, y):
+        p = s.prepare()
+        e = p.evaluate(t, y, ctrl)
+        w = y[10:13]
+        R = e["R"]
+        W, dWdh = s.wind.velocity(e["h"]), s.wind.gradient(e["h"])
+        w_b_dot = -jnp.cross(w, e["w_b"]) + (R.T @ dWdh) * (-e["vel_ned"][2])
+        F_g = s.body.mass * e["g_b"]
+        tau = jnp.concatenate([e["F_a"] + F_g, e["M_a"] + jnp.cross(s.body.r_c, F_g)])
+        ref = kj.kirchhoff_accelerations(
+            s.body.matrix(), s.apparent_mass.matrix(), y[7:13], R.T @ W, w_b_dot, tau
+        )
+        return p.vector_field(t, y, ctrl), ref
+
+    for _ in range(3):
+        y = canopy_initial_state(
+            (0.0, 0.0, -float(rng.uniform(100, 1500))),
+            seed_angles=rng.uniform(-0.5, 0.5, 3),
+            v_body=(4.5, 10.0, 0.0) + rng.normal(0, 1, 3),
+            omega_body=rng.normal(0, 0.3, 3),
+        )
+        f, ref = both(system, jnp.asarray(rng.uniform(0, 10)), y)
+        np.testing.assert_array_equal(np.asarray(f[7:13]), np.asarray(ref))
