@@ -120,6 +120,19 @@ def smooth_tension(raw: ArrayLike, scale: ArrayLike) -> Array:
     return scale * jax.nn.softplus(raw / scale)
 
 
+def _dot3(a, b):
+    """Column-wise dot product of `(3, n)` component arrays (elementwise)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _norm3(a, eps=0.0):
+    """Column-wise `sqrt(|a|^2 + eps^2)` of a `(3, n)` array; `eps` at zero (finite
+    derivatives there)."""
+    sq = _dot3(a, a)
+    pos = sq > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0) + eps**2), eps)
+
+
 def _safe_norm(x, axis=-1, eps=0.0):
     sq = jnp.sum(x * x, axis=axis)
     pos = sq > 0.0
@@ -625,16 +638,25 @@ class LumpedThread(AbstractTether):
         return slice(0 if self.free_a else 1, self.n_segments + (1 if self.free_b else 0))
 
     def nodes(self, y, ends: TetherEnds):
-        """All N + 1 node positions and velocities (NED), ends included."""
+        """All N + 1 node positions and velocities (NED), ends included, as
+        `(N + 1, 3)` arrays."""
+        X, V = self._nodes3(y, ends)
+        return X.T, V.T
+
+    # The stages below work on component arrays of shape (3, n) (x, y, z rows), so
+    # that dot products and norms are elementwise sums of rows rather than reductions:
+    # XLA's CPU backend then fuses a stage into a few kernels instead of one kernel
+    # per reduction (the right-hand side is bound by the kernel count, not by flops).
+    def _nodes3(self, y, ends: TetherEnds):
         n = self.n_state_nodes
-        P, V = y[: 3 * n].reshape(n, 3), y[3 * n :].reshape(n, 3)
-        head_p = [] if self.free_a else [ends.p_a[None, :]]
-        head_v = [] if self.free_a else [ends.v_a[None, :]]
-        tail_p = [] if self.free_b else [ends.p_b[None, :]]
-        tail_v = [] if self.free_b else [ends.v_b[None, :]]
+        P, V = y[: 3 * n].reshape(n, 3).T, y[3 * n :].reshape(n, 3).T
+        head_p = [] if self.free_a else [ends.p_a[:, None]]
+        head_v = [] if self.free_a else [ends.v_a[:, None]]
+        tail_p = [] if self.free_b else [ends.p_b[:, None]]
+        tail_v = [] if self.free_b else [ends.v_b[:, None]]
         return (
-            jnp.concatenate([*head_p, P, *tail_p], axis=0),
-            jnp.concatenate([*head_v, V, *tail_v], axis=0),
+            jnp.concatenate([*head_p, P, *tail_p], axis=1),
+            jnp.concatenate([*head_v, V, *tail_v], axis=1),
         )
 
     def _segments(self, X, V, length: TetherLength):
@@ -642,10 +664,10 @@ class LumpedThread(AbstractTether):
         N = self.n_segments
         l0 = length.L / N
         l0_dot = length.L_dot / N
-        D = X[1:] - X[:-1]
-        dist = _safe_norm(D)
-        e = D / dist[:, None]
-        dist_dot = jnp.sum(e * (V[1:] - V[:-1]), axis=-1)
+        D = X[:, 1:] - X[:, :-1]
+        dist = _norm3(D)
+        e = D / dist
+        dist_dot = _dot3(e, V[:, 1:] - V[:, :-1])
         eps = dist / l0 - 1.0
         eps_dot = dist_dot / l0 - dist * l0_dot / l0**2
         T = smooth_tension(self.EA * eps + self.c_d * eps_dot, self.tension_width)
@@ -653,19 +675,36 @@ class LumpedThread(AbstractTether):
 
     def _drag(self, X, V, dist, e, wind, atmosphere):
         """Stage 2: cross-flow drag on each segment with the wind at its midpoint."""
-        mid = 0.5 * (X[1:] + X[:-1])
-        h = -mid[:, 2]
-        W = jax.vmap(wind.velocity)(h)
+        h = -0.5 * (X[2, 1:] + X[2, :-1])
+        W = jax.vmap(wind.velocity)(h).T
         rho = jax.vmap(atmosphere.density)(h)
-        u = 0.5 * (V[1:] + V[:-1]) - W
-        u_t = jnp.sum(u * e, axis=-1, keepdims=True) * e
+        u = 0.5 * (V[:, 1:] + V[:, :-1]) - W
+        u_t = _dot3(u, e) * e
         u_n = u - u_t
         k = 0.5 * rho * self.d * dist
-        speed_n = _safe_norm(u_n, eps=self.u_eps)
-        speed_t = _safe_norm(u_t, eps=self.u_eps)
-        F_n = -(k * self.C_N * speed_n)[:, None] * u_n
-        F_t = -(k * jnp.pi * self.C_f * speed_t)[:, None] * u_t
-        return F_n + F_t, W
+        speed_n = _norm3(u_n, eps=self.u_eps)
+        speed_t = _norm3(u_t, eps=self.u_eps)
+        return -(k * self.C_N * speed_n) * u_n - (
+            k * jnp.pi * self.C_f * speed_t
+        ) * u_t, W
+
+    def _node_rate(self, V, F, l0, grav, *, positions: bool):
+        """The state rate from the node forces `F` (3, N + 1): position rates (the node
+        velocities, or zero) and accelerations `F / m + grav`."""
+        N = self.n_segments
+        w = jnp.ones(N + 1, V.dtype).at[0].set(0.5).at[N].set(0.5)
+        sl = self._state_slice()
+        acc = F[:, sl] / (self.m_T0 * l0 * w[sl]) + grav[:, None]
+        pos = V[:, sl] if positions else jnp.zeros_like(V[:, sl])
+        return jnp.concatenate([pos.T.reshape(-1), acc.T.reshape(-1)])
+
+    @staticmethod
+    def _pull(Te, half=None):
+        """Node forces (3, N + 1): segment j pulls node j-1 with `Te_j + half_j` and
+        node j with `-Te_j + half_j`."""
+        z = jnp.zeros((3, 1), Te.dtype)
+        a, b = (Te, -Te) if half is None else (Te + half, half - Te)
+        return jnp.concatenate([a, z], axis=1) + jnp.concatenate([z, b], axis=1)
 
     def stiff_forces(self, y, ends: TetherEnds, length: TetherLength):
         """The stiff part of the thread (the implicit term of an IMEX split,
@@ -678,44 +717,52 @@ class LumpedThread(AbstractTether):
         rates, tension forces over node masses; `evaluate`'s rate is this plus
         the drag and gravity terms) and the tension forces on the two ends (NED, N).
         """
-        X, V = self.nodes(y, ends)
+        X, V = self._nodes3(y, ends)
         l0, _, _, e, _, _, T = self._segments(X, V, length)
-        Te = T[:, None] * e
-        zero_row = jnp.zeros((1, 3), X.dtype)
-        F = jnp.concatenate([Te, zero_row]) - jnp.concatenate([zero_row, Te])
-        N = self.n_segments
-        w = jnp.ones(N + 1, X.dtype).at[0].set(0.5).at[N].set(0.5)
-        sl = self._state_slice()
-        acc = F[sl] / (self.m_T0 * l0 * w[sl])[:, None]
-        rate = jnp.concatenate([V[sl].reshape(-1), acc.reshape(-1)])
-        return rate, F[0], F[N]
+        F = self._pull(T * e)
+        rate = self._node_rate(V, F, l0, jnp.zeros(3, X.dtype), positions=True)
+        return rate, F[:, 0], F[:, self.n_segments]
 
     def evaluate(self, y, ends, length, wind, atmosphere, g):
-        X, V = self.nodes(y, ends)
-        l0, D, dist, e, eps, eps_dot, T = self._segments(X, V, length)
-        F_drag, W = self._drag(X, V, dist, e, wind, atmosphere)
-        Te = T[:, None] * e
-        half = 0.5 * F_drag
-        zero_row = jnp.zeros((1, 3), X.dtype)
-        # Node forces: segment j pulls node j-1 along +e_j and node j along -e_j.
-        F = jnp.concatenate([Te + half, zero_row]) + jnp.concatenate(
-            [zero_row, -Te + half]
-        )
+        return self._forces(y, ends, length, wind, atmosphere, g, stiff=True)
+
+    def nonstiff_forces(self, y, ends, length, wind, atmosphere, g) -> TetherForces:
+        """`evaluate` less `stiff_forces`: the explicit term of an IMEX split
+        (`TetheredBodies.vector_field_explicit`), evaluated directly rather than as a
+        difference. Drag and gravity on the nodes, the drag halves at the two ends;
+        the node position rates are zero (they are in the stiff part), and so are the
+        tensions (`tension_a`, `tension_b`).
+
+        **Arguments:** as `evaluate`.
+
+        **Returns:** a `TetherForces`; `extra` holds the segment drag and the wind.
+        """
+        return self._forces(y, ends, length, wind, atmosphere, g, stiff=False)
+
+    def _forces(self, y, ends, length, wind, atmosphere, g, *, stiff: bool):
+        X, V = self._nodes3(y, ends)
         N = self.n_segments
-        w = jnp.ones(N + 1, X.dtype).at[0].set(0.5).at[N].set(0.5)
-        m_nodes = self.m_T0 * l0 * w
-        sl = self._state_slice()
-        grav = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), g])
-        acc = F[sl] / m_nodes[sl][:, None] + grav[None, :]
-        rate = jnp.concatenate([V[sl].reshape(-1), acc.reshape(-1)])
-        m_end = self.m_T0 * l0 * 0.5
         zero = jnp.zeros((), X.dtype)
-        extra = {"nodes_ned": X, "tension": T, "strain": eps, "strain_rate": eps_dot,
-                 "drag": F_drag, "wind": W}  # fmt: skip
+        if stiff:
+            l0, D, dist, e, eps, eps_dot, T = self._segments(X, V, length)
+        else:  # geometry only: no strain, no tension
+            l0 = length.L / N
+            D = X[:, 1:] - X[:, :-1]
+            dist = _norm3(D)
+            e = D / dist
+        F_drag, W = self._drag(X, V, dist, e, wind, atmosphere)
+        F = self._pull(T * e if stiff else jnp.zeros_like(e), 0.5 * F_drag)
+        grav = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), g])
+        rate = self._node_rate(V, F, l0, grav, positions=stiff)
+        m_end = self.m_T0 * l0 * 0.5
+        extra = {"drag": F_drag.T, "wind": W.T}
+        if stiff:
+            extra.update(nodes_ned=X.T, tension=T, strain=eps, strain_rate=eps_dot)
+        T_a, T_b = (T[0], T[-1]) if stiff else (zero, zero)
         return TetherForces(
-            F[0], F[N], jnp.where(self.free_a, zero, m_end),
-            jnp.where(self.free_b, zero, m_end), rate, T[0], T[-1],
-            e[0], zero, extra,
+            F[:, 0], F[:, N], jnp.where(self.free_a, zero, m_end),
+            jnp.where(self.free_b, zero, m_end), rate, T_a, T_b,
+            e[:, 0], zero, extra,
         )  # fmt: skip
 
     def parameter_refs(self, get, prefix: str) -> dict[str, ParamRef]:

@@ -76,6 +76,63 @@ __all__ = [
 BODY_STATE = 13
 
 
+def _mv(A, x):
+    """`A @ x` as a multiply and a sum (fuses with its neighbours on XLA's CPU
+    backend, where a small `dot` is a kernel of its own)."""
+    return jnp.sum(A * x[None, :], axis=-1)
+
+
+def _mm(A, B):
+    """`A @ B` for small matrices, as a broadcast multiply and a sum."""
+    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+
+
+def _inv3(A):
+    """Inverse of a 3x3 matrix by its adjugate (closed form, elementwise)."""
+    a, b, c = A[0, 0], A[0, 1], A[0, 2]
+    d, e, f = A[1, 0], A[1, 1], A[1, 2]
+    g, h, i = A[2, 0], A[2, 1], A[2, 2]
+    adj = jnp.stack(
+        [
+            jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e]),
+            jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f]),
+            jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d]),
+        ]
+    )
+    return adj / (a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0])
+
+
+def inv_spd6(M: Float[Array, "6 6"]) -> Float[Array, "6 6"]:
+    """Inverse of a symmetric positive-definite 6x6 matrix (a body's generalised mass
+    matrix `M_RB + Lambda`, with any lumped end masses) by 3x3 blocks: the inverse of
+    the translational block and of its Schur complement, each by its adjugate.
+
+    A closed form of elementwise operations instead of a LAPACK factorisation per
+    evaluation: on XLA's CPU backend the right-hand side is bound by the number of
+    small kernels, and a matrix that depends on parameters only (a fixed-length
+    tether) is then hoisted out of the solver's loop. Both blocks of an SPD matrix
+    are SPD, so no pivoting is needed.
+
+    **Arguments:**
+
+    - `M`: the matrix (symmetric, positive definite).
+
+    **Returns:** `M^-1`.
+    """
+    A, B, D = M[:3, :3], M[:3, 3:], M[3:, 3:]
+    Ai = _inv3(A)
+    AiB = _mm(Ai, B)
+    Si = _inv3(D - _mm(B.T, AiB))
+    top_right = -_mm(AiB, Si)
+    top_left = Ai - _mm(top_right, AiB.T)
+    return jnp.concatenate(
+        [
+            jnp.concatenate([top_left, top_right], axis=1),
+            jnp.concatenate([top_right.T, Si], axis=1),
+        ]
+    )
+
+
 def euler321_along(direction_ned: ArrayLike, up_hint: ArrayLike = (0.0, 0.0, -1.0)):
     """3-2-1 Euler angles `(yaw, pitch, roll)` (rad) of body axes whose x axis points
     along `direction_ned`, with y in the plane of x and `up_hint` (a trailing braking
@@ -364,7 +421,8 @@ class TetheredBodies(AbstractSystem):
                 )
                 Gt[k] = Gt[k].at[:, j].add(sign * (self._H(end.r).T @ b_k))
                 cterm = cterm.at[j].add(sign * jnp.dot(b_k, c))
-        sol = [jnp.linalg.solve(M[k], jnp.concatenate([rhs[k][:, None], Gt[k]], axis=1))
+        Minv = [inv_spd6(M[k]) for k in range(nb)]
+        sol = [_mm(Minv[k], jnp.concatenate([rhs[k][:, None], Gt[k]], axis=1))
                for k in range(nb)]  # fmt: skip
         if nr == 0:
             return [x[:, 0] for x in sol], jnp.zeros(0, dtype)
@@ -379,7 +437,9 @@ class TetheredBodies(AbstractSystem):
             return jnp.zeros(2, self.g.dtype)
         return jnp.asarray(controls(t), self.g.dtype)
 
-    def _evaluate(self, t, y, controls):
+    def _evaluate(self, t, y, controls, *, stiff: bool = True):
+        """All stages at one instant; `stiff=False` leaves out the threads' tensions
+        (`LumpedThread.nonstiff_forces`: the explicit term of the IMEX split)."""
         ctrl = self._controls(t, controls)
         bst = [self._body_stage(b, self.body_state(y, k), ctrl)
                for k, b in enumerate(self.bodies)]  # fmt: skip
@@ -390,16 +450,12 @@ class TetheredBodies(AbstractSystem):
             length = lk.length(t)
             lengths.append(length)
             ends = TetherEnds(pa, va, pb, vb)
+            soft = not stiff and isinstance(lk.tether, LumpedThread)
+            evaluate = lk.tether.nonstiff_forces if soft else lk.tether.evaluate
             forces.append(
-                lk.tether.evaluate(
-                    self.link_state(y, k),
-                    ends,
-                    length,
-                    self.wind,
-                    self.atmosphere,
-                    self.g,
-                )
-            )
+                evaluate(self.link_state(y, k), ends, length, self.wind,
+                         self.atmosphere, self.g)
+            )  # fmt: skip
         M, rhs = self._load_stage(bst, forces)
         nu_dot, T_rigid = self._constraint_stage(bst, forces, M, rhs)
         return bst, forces, lengths, nu_dot, T_rigid
@@ -408,11 +464,13 @@ class TetheredBodies(AbstractSystem):
     def vector_field(self, t, y, controls):
         return self._assemble_rate(self._evaluate(t, y, controls))
 
-    def _assemble_rate(self, evaluated):
+    def _assemble_rate(self, evaluated, *, stiff: bool = True):
         bst, forces, _, nu_dot, T_rigid = evaluated
         parts = []
         for s, nd in zip(bst, nu_dot, strict=True):
-            parts += [s["vel_ned"], s["q_dot"], nd]
+            # the body position rate `R v` is in the implicit part of the IMEX split
+            pos_rate = s["vel_ned"] if stiff else jnp.zeros_like(s["vel_ned"])
+            parts += [pos_rate, s["q_dot"], nd]
         j = 0
         for lk, f in zip(self.links, forces, strict=True):
             if lk.tether.is_constraint:
@@ -425,16 +483,31 @@ class TetheredBodies(AbstractSystem):
     # ---------------------------------------------------- IMEX split (KenCarp)
     def vector_field_explicit(self, t, y, controls):
         """The non-stiff part of `vector_field` for an IMEX solver: everything except
-        the threads' stiff term (`LumpedThread.stiff_rate`: node position rates and
-        the accelerations from their segment tensions). The bodies' whole dynamics
-        (aerodynamics, gravity, the tether forces at their attachment points) stay
-        here, as do the threads' drag and gravity.
+        the threads' stiff term (`LumpedThread.stiff_forces`: node position rates and
+        the accelerations from their segment tensions) and the body position rates.
+        The bodies' whole dynamics (aerodynamics, gravity, the non-tension forces at
+        their attachment points) stay here, as do the threads' drag and gravity.
+
+        Evaluated directly (`LumpedThread.nonstiff_forces`; the body accelerations are
+        linear in the tension forces, so leaving those out is exactly the
+        difference); where a rigid link shares a body with a thread its constraint
+        tension depends on the thread's, and the part is `vector_field -
+        vector_field_implicit` instead.
 
         **Returns:** the rate, `vector_field_explicit + vector_field_implicit ==
         vector_field` (to rounding).
         """
-        return self.vector_field(t, y, controls) - self.vector_field_implicit(
-            t, y, controls
+        if self._rigid_with_thread():
+            return self.vector_field(t, y, controls) - self.vector_field_implicit(
+                t, y, controls
+            )
+        evaluated = self._evaluate(t, y, controls, stiff=False)
+        return self._assemble_rate(evaluated, stiff=False)
+
+    def _rigid_with_thread(self) -> bool:
+        kinds = [lk.tether for lk in self.links]
+        return any(k.is_constraint for k in kinds) and any(
+            isinstance(k, LumpedThread) for k in kinds
         )
 
     def vector_field_implicit(self, t, y, controls):
@@ -476,7 +549,7 @@ class TetheredBodies(AbstractSystem):
         parts = []
         for k in range(nb):
             _, R, v, _ = kin[k]
-            nu_dot = jnp.linalg.solve(M[k], gen[k])
+            nu_dot = _mv(inv_spd6(M[k]), gen[k])
             parts += [R @ v, jnp.zeros(4, y.dtype), nu_dot]
         return jnp.concatenate(parts + links)
 
