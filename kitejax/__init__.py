@@ -328,4 +328,8 @@ from .analysis._tethered_trim import tethered_initial_table, trim_tethered
 # isort: split
 from .analysis._imex import DenseChord, imex_solver
 
+# --- linearly implicit W-method for stiff tethers (kitefast helper) ---
+# isort: split
+from .analysis._imex import RosenbrockW
+
 __version__ = "0.1.0"

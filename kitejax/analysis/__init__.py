@@ -57,3 +57,7 @@ from ._tethered_trim import trim_tethered as trim_tethered
 # isort: split
 from ._imex import DenseChord as DenseChord
 from ._imex import imex_solver as imex_solver
+
+# --- linearly implicit W-method for stiff tethers (kitefast helper) ---
+# isort: split
+from ._imex import RosenbrockW as RosenbrockW

@@ -101,3 +101,75 @@ def test_gradient_through_imex_matches_finite_differences():
         xm[k] = xm[k] - h
         fd = (loss(*xp) - loss(*xm)) / (2 * h)
         np.testing.assert_allclose(float(g[k]), float(fd), rtol=2e-3, atol=1e-6)
+
+
+class _Relaxation(eqx.Module):
+    """`y' = -k (y - cos t)` (exact solution known), split into a stiff part
+    `-split k y` (`split = 1`: the exact Jacobian; `0`: the W-method's matrix is
+    zero). Array leaves, so that every case shares one compilation."""
+
+    k: jax.Array
+    split: jax.Array
+
+    def __init__(self, k=50.0, split=1.0):
+        self.k, self.split = jnp.asarray(k), jnp.asarray(split)
+
+    def vector_field(self, t, y, controls):
+        return -self.k * (y - jnp.cos(t))
+
+    def vector_field_implicit(self, t, y, controls):
+        return -self.split * self.k * y
+
+    def exact(self, t, y0):
+        k = self.k
+        particular = (k * k * jnp.cos(t) + k * jnp.sin(t)) / (k * k + 1.0)
+        return particular + (y0 - k * k / (k * k + 1.0)) * jnp.exp(-k * t)
+
+
+@eqx.filter_jit
+def _fixed_step_errors(system, dts, y0=1.0, t1=0.5):
+    """End-point errors of fixed-step RosenbrockW runs, one per step in `dts`."""
+    import diffrax
+
+    def one(dt):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, args: args[0].vector_field(t, y, args[1])),
+            kj.RosenbrockW(),
+            0.0, t1, dt, jnp.array([y0]), args=(system, None),
+            stepsize_controller=diffrax.ConstantStepSize(), max_steps=1024,
+        )  # fmt: skip
+        return jnp.abs(sol.ys[-1, 0] - system.exact(t1, y0))
+
+    return jax.vmap(one)(dts)
+
+
+def test_rosenbrock_w_is_third_order_with_the_stiff_jacobian_and_with_none():
+    # A W-method keeps its order whatever matrix replaces the Jacobian: the exact one
+    # (implicit part -k y) and none at all (zero) both converge at order 3 against
+    # the closed-form solution; the coefficients are those of ROS34PW2.
+    dts = jnp.array([0.01, 0.005, 0.0025])
+    for split in (1.0, 0.0):
+        errs = np.asarray(_fixed_step_errors(_Relaxation(split=split), dts))
+        orders = np.log2(errs[:-1] / errs[1:])
+        assert np.all((orders > 2.7) & (orders < 3.4)), (split, errs, orders)
+    # k = 1e5 with h = 0.01: far outside any explicit stability region; the frozen
+    # stiff Jacobian keeps it stable and accurate (the fast mode is gone by t = 0.5)
+    err = _fixed_step_errors(_Relaxation(k=1e5), jnp.array([0.01, 0.01, 0.01]))
+    assert float(err[0]) < 1e-6
+
+
+@pytest.mark.slow  # a Tsit5 rtol 1e-10 reference and two compilations: ~30 s idle
+def test_rosenbrock_w_agrees_with_the_explicit_solver_on_a_thread():
+    system, y0 = _body_on_thread(EA=2e5, N=3)
+    ts = jnp.linspace(0.0, 1.0, 6)
+    ref = kj.simulate(system, y0, 0.0, 1.0, ts=ts, rtol=1e-10, atol=1e-10)
+    w = kj.simulate(
+        system, y0, 0.0, 1.0, ts=ts, solver=kj.RosenbrockW(), rtol=1e-6, atol=1e-6
+    )
+    assert bool(ref.success) and bool(w.success)
+    assert float(jnp.max(jnp.abs(w.ys[:, :3] - ref.ys[:, :3]))) < 1e-3
+    T_ref = ref.outputs(system)["tether.tension_b"]
+    T_w = w.outputs(system)["tether.tension_b"]
+    assert float(jnp.max(jnp.abs(T_w[1:] - T_ref[1:]))) < 5e-3 * float(
+        jnp.mean(T_ref[1:])
+    )

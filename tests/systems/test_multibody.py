@@ -475,3 +475,23 @@ def test_make_drop_records_tether_force_at_both_koushes(tmp_path):
     assert rc == 0
     header = (out / "log.csv").read_text().splitlines()[0]
     assert "load_main" in header and "load_brake" in header
+
+
+def test_closed_form_mass_matrix_inverse_matches_numpy():
+    from kitejax.systems._multibody import inv_spd6
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        A = rng.normal(size=(6, 6))
+        M = A @ A.T + 0.5 * np.eye(6)  # SPD, condition up to ~1e3
+        np.testing.assert_allclose(
+            np.asarray(inv_spd6(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-9, atol=1e-12
+        )
+    # a body-like matrix: masses ~100 kg, inertias ~10-1000 kg m^2, offsets ~5 m
+    H = np.concatenate(
+        [np.eye(3), -np.array([[0, -0.1, 0], [0.1, 0, 4.5], [0, -4.5, 0]])], 1
+    )
+    M = 106.0 * H.T @ H + np.diag([80.0, 18.0, 15.0, 120.0, 900.0, 600.0])
+    np.testing.assert_allclose(
+        np.asarray(inv_spd6(jnp.asarray(M))) @ M, np.eye(6), atol=1e-10
+    )
