@@ -41,6 +41,7 @@ def solvers():
         "explicit Tsit5": diffrax.Tsit5(),
         "implicit Kvaerno5": diffrax.Kvaerno5(root_finder=chord),
         "IMEX KenCarp4": kj.imex_solver(4),
+        "W-method RosenbrockW": kj.RosenbrockW(),
     }
 
 
@@ -129,6 +130,7 @@ def wind_kite(t1, rtols):
     for name, solver in (
         ("explicit Tsit5", diffrax.Tsit5()),
         ("IMEX KenCarp4", kj.imex_solver(4)),
+        ("W-method RosenbrockW", kj.RosenbrockW()),
     ):
         for rtol in rtols:
             sol, r = run_one(S, y0, solver, t1, rtol, ts, c)
@@ -146,7 +148,7 @@ def wind_kite(t1, rtols):
     return case_, rows
 
 
-def ensemble(case_, members, t1, rtol):
+def ensemble(case_, members, t1, rtol, only=()):
     """`members` wind kites with EA and the wind speed spread +-20 %."""
     S, y0, c = case_.system, case_.y0, case_.controls
     rng = np.random.default_rng(0)
@@ -159,10 +161,14 @@ def ensemble(case_, members, t1, rtol):
     y0s = jnp.broadcast_to(y0, (members, y0.shape[0]))
     ts = jnp.linspace(0.0, t1, 11)
     rows = []
-    for name, kw in (
+    methods = (
         ("vmap, IMEX KenCarp4", dict(solver=kj.imex_solver(4))),
+        ("vmap, W-method RosenbrockW", dict(solver=kj.RosenbrockW())),
         ("lockstep DP5 (explicit)", dict(method="lockstep")),
-    ):
+    )
+    for name, kw in methods:
+        if only and not any(o in name for o in only):
+            continue
 
         def go(kw=kw):
             return kj.simulate_ensemble(
@@ -280,7 +286,12 @@ def table(scal, kite, ens):
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--members", type=int, default=1000)
+    p.add_argument("--members", type=int, nargs="*", default=[1000])
+    p.add_argument(
+        "--ensemble-methods", nargs="*", default=(),
+        help="substrings of the ensemble methods to run (default: all)",
+    )  # fmt: skip
+    p.add_argument("--kite-rtols", type=float, nargs="*", default=[1e-6, 1e-5])
     p.add_argument("--kite-t1", type=float, default=20.0)
     p.add_argument("--ensemble-t1", type=float, default=1.0)
     p.add_argument("--Ns", type=int, nargs="*", help="segment counts (default: all)")
@@ -312,9 +323,11 @@ def main():
         figure(scal, EAs)
     kite, ens = [], []
     if not args.skip_kite:
-        case_, kite = wind_kite(args.kite_t1, (1e-6, 1e-5))
-        if args.members:
-            ens = ensemble(case_, args.members, args.ensemble_t1, 1e-6)
+        case_, kite = wind_kite(args.kite_t1, tuple(args.kite_rtols))
+        for m in args.members:
+            ens += ensemble(
+                case_, m, args.ensemble_t1, 1e-6, tuple(args.ensemble_methods)
+            )
     text = table(scal, kite, ens)
     stem = "kite" if args.skip_scaling else ("scaling" if args.skip_kite else "all")
     stem += "_N" + "-".join(map(str, Ns)) if args.Ns else ""

@@ -666,7 +666,7 @@ class LumpedThread(AbstractTether):
         l0_dot = length.L_dot / N
         D = X[:, 1:] - X[:, :-1]
         dist = _norm3(D)
-        e = D / dist
+        e = D / dist[None, :]
         dist_dot = _dot3(e, V[:, 1:] - V[:, :-1])
         eps = dist / l0 - 1.0
         eps_dot = dist_dot / l0 - dist * l0_dot / l0**2
@@ -679,14 +679,13 @@ class LumpedThread(AbstractTether):
         W = jax.vmap(wind.velocity)(h).T
         rho = jax.vmap(atmosphere.density)(h)
         u = 0.5 * (V[:, 1:] + V[:, :-1]) - W
-        u_t = _dot3(u, e) * e
+        u_t = _dot3(u, e)[None, :] * e
         u_n = u - u_t
         k = 0.5 * rho * self.d * dist
         speed_n = _norm3(u_n, eps=self.u_eps)
         speed_t = _norm3(u_t, eps=self.u_eps)
-        return -(k * self.C_N * speed_n) * u_n - (
-            k * jnp.pi * self.C_f * speed_t
-        ) * u_t, W
+        k_n, k_t = k * self.C_N * speed_n, k * jnp.pi * self.C_f * speed_t
+        return -k_n[None, :] * u_n - k_t[None, :] * u_t, W
 
     def _node_rate(self, V, F, l0, grav, *, positions: bool):
         """The state rate from the node forces `F` (3, N + 1): position rates (the node
@@ -694,7 +693,7 @@ class LumpedThread(AbstractTether):
         N = self.n_segments
         w = jnp.ones(N + 1, V.dtype).at[0].set(0.5).at[N].set(0.5)
         sl = self._state_slice()
-        acc = F[:, sl] / (self.m_T0 * l0 * w[sl]) + grav[:, None]
+        acc = F[:, sl] / (self.m_T0 * l0 * w[sl])[None, :] + grav[:, None]
         pos = V[:, sl] if positions else jnp.zeros_like(V[:, sl])
         return jnp.concatenate([pos.T.reshape(-1), acc.T.reshape(-1)])
 
@@ -719,7 +718,7 @@ class LumpedThread(AbstractTether):
         """
         X, V = self._nodes3(y, ends)
         l0, _, _, e, _, _, T = self._segments(X, V, length)
-        F = self._pull(T * e)
+        F = self._pull(T[None, :] * e)
         rate = self._node_rate(V, F, l0, jnp.zeros(3, X.dtype), positions=True)
         return rate, F[:, 0], F[:, self.n_segments]
 
@@ -749,9 +748,9 @@ class LumpedThread(AbstractTether):
             l0 = length.L / N
             D = X[:, 1:] - X[:, :-1]
             dist = _norm3(D)
-            e = D / dist
+            e = D / dist[None, :]
         F_drag, W = self._drag(X, V, dist, e, wind, atmosphere)
-        F = self._pull(T * e if stiff else jnp.zeros_like(e), 0.5 * F_drag)
+        F = self._pull(T[None, :] * e if stiff else jnp.zeros_like(e), 0.5 * F_drag)
         grav = jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), g])
         rate = self._node_rate(V, F, l0, grav, positions=stiff)
         m_end = self.m_T0 * l0 * 0.5

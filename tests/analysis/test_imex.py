@@ -46,13 +46,13 @@ def test_split_sums_to_the_vector_field_and_the_implicit_part_is_the_tension():
 
 
 @pytest.mark.slow  # ~30 s idle (two solver compilations), 116 s at load 12
-def test_imex_agrees_with_the_explicit_solver_and_steps_over_the_axial_modes():
+@pytest.mark.parametrize("name", ["KenCarp4", "RosenbrockW"])
+def test_imex_agrees_with_the_explicit_solver_and_steps_over_the_axial_modes(name):
     system, y0 = _body_on_thread(EA=2e5, N=3)
     ts = jnp.linspace(0.0, 1.0, 6)
     ref = kj.simulate(system, y0, 0.0, 1.0, ts=ts, rtol=1e-10, atol=1e-10)
-    imex = kj.simulate(
-        system, y0, 0.0, 1.0, ts=ts, solver=kj.imex_solver(), rtol=1e-6, atol=1e-6
-    )
+    solver = kj.imex_solver() if name == "KenCarp4" else kj.RosenbrockW()
+    imex = kj.simulate(system, y0, 0.0, 1.0, ts=ts, solver=solver, rtol=1e-6, atol=1e-6)
     assert bool(ref.success) and bool(imex.success)
     # body position within 1 mm, thread tension at the body within 0.5 % of its mean
     err = float(jnp.max(jnp.abs(imex.ys[:, :3] - ref.ys[:, :3])))
@@ -64,7 +64,8 @@ def test_imex_agrees_with_the_explicit_solver_and_steps_over_the_axial_modes():
     )
     tsit = kj.simulate(system, y0, 0.0, 1.0, ts=ts, rtol=1e-6, atol=1e-6)
     # the explicit solver is held to the axial modes' stability limit; IMEX is not
-    assert int(imex.num_steps) * 5 < int(tsit.num_steps)
+    # (the third-order W-method needs more steps than the fourth-order KenCarp4)
+    assert int(imex.num_steps) * (5 if name == "KenCarp4" else 2) < int(tsit.num_steps)
 
 
 def test_imex_rejects_a_system_without_a_split():
@@ -156,20 +157,3 @@ def test_rosenbrock_w_is_third_order_with_the_stiff_jacobian_and_with_none():
     # stiff Jacobian keeps it stable and accurate (the fast mode is gone by t = 0.5)
     err = _fixed_step_errors(_Relaxation(k=1e5), jnp.array([0.01, 0.01, 0.01]))
     assert float(err[0]) < 1e-6
-
-
-@pytest.mark.slow  # a Tsit5 rtol 1e-10 reference and two compilations: ~30 s idle
-def test_rosenbrock_w_agrees_with_the_explicit_solver_on_a_thread():
-    system, y0 = _body_on_thread(EA=2e5, N=3)
-    ts = jnp.linspace(0.0, 1.0, 6)
-    ref = kj.simulate(system, y0, 0.0, 1.0, ts=ts, rtol=1e-10, atol=1e-10)
-    w = kj.simulate(
-        system, y0, 0.0, 1.0, ts=ts, solver=kj.RosenbrockW(), rtol=1e-6, atol=1e-6
-    )
-    assert bool(ref.success) and bool(w.success)
-    assert float(jnp.max(jnp.abs(w.ys[:, :3] - ref.ys[:, :3]))) < 1e-3
-    T_ref = ref.outputs(system)["tether.tension_b"]
-    T_w = w.outputs(system)["tether.tension_b"]
-    assert float(jnp.max(jnp.abs(T_w[1:] - T_ref[1:]))) < 5e-3 * float(
-        jnp.mean(T_ref[1:])
-    )
