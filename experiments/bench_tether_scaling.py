@@ -218,7 +218,7 @@ def figure(rows, EAs):
 
     fig, axes = plt.subplots(1, len(EAs), figsize=(4.2 * len(EAs), 3.8), sharey=True)
     for ax, EA in zip(np.atleast_1d(axes), EAs, strict=True):
-        for name, mk in zip(solvers(), "osD", strict=True):
+        for name, mk in zip(solvers(), "osD^", strict=True):
             pts = [
                 (r["N"], r["cpu"]) for r in rows if r["EA"] == EA and r["solver"] == name
             ]
