@@ -259,9 +259,17 @@ def _lockstep_options(kwargs) -> dict:
     return opts
 
 
+def _prepared(sysb):
+    """`prepare()` of every member of a batched system (a batched prepared one)."""
+    return eqx.filter_vmap(lambda s: s.prepare())(sysb)
+
+
 def _batched_functions(sysb, ctrl, controls_batched, stop_at_ground, t0, y0b):
     """The vmapped vector field and termination height of a (shard of a) batch, on
-    states with the members last, `(n, B)`."""
+    states with the members last, `(n, B)`. Each member's parameter-only work
+    (`AbstractSystem.prepare`: mass matrices, their factors) is done here, once per
+    solve and before the time loop, as [`simulate`][] does."""
+    sysb = _prepared(sysb)
     dyn, static = eqx.partition(sysb, eqx.is_array)
     if controls_batched:
         dyn_c, static_c = eqx.partition(ctrl, eqx.is_array)

@@ -256,3 +256,50 @@ def test_default_chunks_are_equal_and_bounded():
         count = -(-per_dev // chunk)
         assert chunk <= _LOCKSTEP_CHUNK
         assert count * chunk - per_dev < count  # padding below one member per chunk
+
+
+def _canopy_batch():
+    base = kj.load_system(os.path.join(ROOT, "data", "systems", "canopy_payload.toml"))
+    names = ["lambda_11", "C_x[const]", "mass"]
+    scale = np.array([[1.0, 1.0, 1.0], [1.2, 0.9, 1.1], [0.8, 1.1, 0.9]])
+    sysb = batch_parameters(base, names, np.asarray(base.get_parameters(names)) * scale)
+    y0s = jnp.stack([
+        kj.canopy_initial_state((0.0, 0.0, -1000.0), seed_angles=(th, 0.0, 0.0),
+                                velocity_ned=(-1.4, 17.9, 4.5))
+        for th in (0.0, 0.1, 0.25)
+    ])  # fmt: skip
+    return sysb, y0s
+
+
+def test_lockstep_field_runs_on_prepared_members():
+    # Issue 11: the lock-step field runs on each member's `prepare()` (mass matrices
+    # and their Cholesky factor once per solve, before the time loop), with the
+    # system's values exactly.
+    from kitejax.analysis._ensemble import _batched_functions, _prepared
+
+    sysb, y0s = _canopy_batch()
+    prep = _prepared(sysb)
+    assert isinstance(prep, kj.PreparedCanopyPayload)
+    assert prep.chol.shape == (3, 6, 6)
+    field, height = _batched_functions(sysb, None, False, True, 0.0, y0s)
+    t = jnp.zeros(3)
+    f = jax.jit(field)(t, y0s.T)
+    # the unprepared systems' own field, vmapped (each member's mass matrix solve)
+    ref = eqx.filter_jit(eqx.filter_vmap(lambda s, y: s.vector_field(0.0, y, None)))(
+        sysb, y0s
+    )
+    np.testing.assert_allclose(np.asarray(f).T, np.asarray(ref), rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(np.asarray(jax.jit(height)(t, y0s.T)), 1000.0)
+
+
+@pytest.mark.slow  # ~22 s (compiles the canopy lock-step loop and a diffrax solve)
+def test_canopy_lockstep_equals_per_member_simulate():
+    sysb, y0s = _canopy_batch()
+    ts = jnp.linspace(0.0, 3.0, 7)
+    fast = simulate_ensemble(sysb, y0s, 0.0, 3.0, ts=ts, method="lockstep", **TIGHT)
+    assert np.all(np.asarray(fast.success))
+    for b in range(3):
+        ref = kj.simulate(_member(sysb, b), y0s[b], 0.0, 3.0, ts=ts, **TIGHT)
+        np.testing.assert_allclose(
+            np.asarray(fast.ys[b]), np.asarray(ref.ys), rtol=1e-7, atol=1e-6
+        )
