@@ -291,21 +291,98 @@ def canopy_states_from_log(
 def linear_parameters(system, names: Sequence[str], t, y, controls=None) -> list[str]:
     """The subset of `names` in which the vector field is affine at the sample points
     `t` (K,), `y` (K, n) (each parameter tested alone, from two base values)."""
-    out = []
-    base = np.asarray(system.get_parameters(list(names)))
+    names = list(names)
+    if not names:
+        return []
+    w0 = jnp.asarray(system.get_parameters(names))
+    w1 = w0 + 0.37 * (jnp.abs(w0) + 1.0)
+    d = [None] * len(names)
+    for idx, (rest, dyn0, dyn1, tan) in _perturbations(system, names, w0, w1):
+        if not jax.tree_util.tree_leaves(tan):  # no leaf moves: zero derivatives
+            out = np.zeros((len(idx), 2, 1, 1))
+        else:
+            out = np.asarray(_field_jacobians(rest, dyn0, dyn1, tan, t, y, controls))
+        for row, i in enumerate(idx):
+            d[i] = out[row]
+    lin = []
+    for nm, (d0, d1) in zip(names, d, strict=True):
+        scale = max(float(np.max(np.abs(d0))), float(np.max(np.abs(d1))))
+        if scale == 0.0 or float(np.max(np.abs(d1 - d0))) / scale < 1e-6:
+            lin.append(nm)
+    return lin
+
+
+def _perturbations(system, names, w0, w1):
+    """Each name set alone (`with_parameters([name], w)`, so names sharing a leaf are
+    perturbed one at a time, as in a loop over names): the system at `w0[i]` and
+    `w1[i]` and its tangent `d system / d w` (exact: setting a leaf is affine), as
+    floating-point leaves stacked over the names, grouped by the rest of the tree
+    (one group unless a name turns a non-array leaf into an array).
+
+    **Returns:** a list of `(indices, (rest, dyn0, dyn1, tangent))`: `rest` the
+    system without the leaves some name moves, the other three those leaves."""
+    groups: list[tuple[list[int], Any, list, list, list]] = []
     for i, nm in enumerate(names):
 
-        def field(w, t_, y_, nm=nm):
-            return system.with_parameters([nm], w[None]).vector_field(t_, y_, controls)
+        def at(w, nm=nm):
+            return system.with_parameters([nm], w[None])
 
-        w0 = jnp.asarray(base[i])
-        w1 = w0 + 0.37 * (jnp.abs(w0) + 1.0)
-        jac = jax.vmap(jax.jacfwd(field), in_axes=(None, 0, 0))
-        d0, d1 = jac(w0, t, y), jac(w1, t, y)
-        scale = max(float(jnp.max(jnp.abs(d0))), float(jnp.max(jnp.abs(d1))))
-        if scale == 0.0 or float(jnp.max(jnp.abs(d1 - d0))) / scale < 1e-6:
-            out.append(nm)
+        s0, tan = eqx.filter_jvp(at, (w0[i],), (jnp.ones_like(w0[i]),))
+        dyn0, static = eqx.partition(s0, eqx.is_inexact_array)
+        dyn1 = eqx.filter(at(w1[i]), eqx.is_inexact_array)
+        tan = jax.tree_util.tree_map(
+            lambda d, x: jnp.zeros_like(d) if x is None else x,
+            dyn0,
+            eqx.filter(tan, eqx.is_inexact_array),
+            is_leaf=lambda x: x is None,
+        )
+        for g in groups:
+            if eqx.tree_equal(g[1], static) is True:
+                break
+        else:
+            g = ([], static, [], [], [])
+            groups.append(g)
+        for lst, item in zip(g[2:], (dyn0, dyn1, tan), strict=True):
+            lst.append(item)
+        g[0].append(i)
+
+    def stack(trees):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+    out = []
+    for idx, static, dyn0, dyn1, tan in groups:
+        dyn0, dyn1, tan = stack(dyn0), stack(dyn1), stack(tan)
+        # Leaves no name moves (zero tangent): one unbatched copy, not differentiated.
+        moved = jax.tree_util.tree_map(lambda x: bool(jnp.any(x != 0)), tan)
+        fixed = jax.tree_util.tree_map(lambda m, x: None if m else x[0], moved, dyn0)
+        keep = eqx.combine(fixed, static)
+        out.append((idx, (keep, *(_moved_leaves(moved, x) for x in (dyn0, dyn1, tan)))))
     return out
+
+
+def _moved_leaves(mask, tree):
+    """The leaves of `tree` where `mask` is True (None elsewhere)."""
+    return jax.tree_util.tree_map(lambda m, x: x if m else None, mask, tree)
+
+
+@eqx.filter_jit
+def _field_jacobians(rest, dyn0, dyn1, tan, t, y, controls):
+    """`d field / d w` of each stacked name at its two points and the samples:
+    `(names, 2, K, n)` (one compiled call whatever the number of names; `rest`: the
+    system without the moved leaves, see [`_perturbations`][])."""
+
+    def jac(dyn, tn, t_, y_):
+        def field(d):
+            return eqx.combine(d, rest).vector_field(t_, y_, controls)
+
+        return jax.jvp(field, (dyn,), (tn,))[1]
+
+    samples = jax.vmap(jac, in_axes=(None, None, 0, 0))
+
+    def both(d0, d1, tn):
+        return jnp.stack([samples(d0, tn, t, y), samples(d1, tn, t, y)])
+
+    return jax.vmap(both)(dyn0, dyn1, tan)
 
 
 def equation_error_values(
