@@ -116,6 +116,50 @@ def test_linear_parameter_detection(drop):
     assert lin == ["C_x[const]", "m_z[a1]", "C_x[d1]"]
 
 
+class _Shared(kj.AbstractSystem):
+    """Test double: y' = [c0 y0 + c1^2 y1, k sin(y0) + c0 c1], with names that share
+    the leaf `c` and aliases of `c[0]` and `c[1]`."""
+
+    c: jax.Array
+    k: jax.Array
+
+    def state_names(self):
+        return ("y0", "y1")
+
+    def vector_field(self, t, y, controls):
+        c0, c1 = self.c[0], self.c[1]
+        return jnp.stack([c0 * y[0] + c1**2 * y[1], self.k * jnp.sin(y[0]) + c0 * c1])
+
+    def outputs(self, t, y, controls):
+        return {}
+
+    def termination_height(self, t, y):
+        return None
+
+    def parameter_refs(self):
+        from kitejax.systems._base import ParamRef
+
+        return {
+            "c0": ParamRef(lambda s: s.c, (0,)),
+            "c0_alias": ParamRef(lambda s: s.c, (0,)),
+            "c1": ParamRef(lambda s: s.c, (1,)),
+            "c1_alias": ParamRef(lambda s: s.c, (1,)),
+            "k": ParamRef(lambda s: s.k),
+        }
+
+
+def test_linear_parameters_with_names_sharing_a_leaf():
+    # Each name is set alone: c0 and its alias enter affinely (c0 y0 + c0 c1), c1
+    # and its alias do not (names set together, an alias written last would hide
+    # c1's perturbation: a zero derivative, wrongly affine), k does.
+    system = _Shared(jnp.array([0.7, -1.3]), jnp.asarray(2.0))
+    t = jnp.linspace(0.0, 1.0, 4)
+    y = jnp.stack([jnp.linspace(0.1, 1.0, 4), jnp.linspace(-1.0, 2.0, 4)], axis=1)
+    names = ["c0", "c1", "k", "c0_alias", "c1_alias"]
+    assert linear_parameters(system, names, t, y) == ["c0", "k", "c0_alias"]
+    assert linear_parameters(system, ["c1"], t, y) == []
+
+
 @pytest.mark.slow  # ~30 s; state reconstruction and linearity stay in the default run
 def test_equation_error_estimates_from_a_poor_start(drop):
     system, names, true, start, rec = poor_start(drop)
