@@ -54,6 +54,7 @@ import numpy as np
 
 from .._custom_types import Array, ArrayLike, Bool, Float, Scalar, Vec3, Vec6
 from .._params import ParamRef
+from ._vec import components, cross3
 
 __all__ = [
     "AbstractCanopyAero",
@@ -104,9 +105,9 @@ def total_angle_of_attack(v_D: Float[ArrayLike, "3"]) -> Scalar:
     **Returns:** `alpha1`; 0 with zero gradient at zero airspeed; at axial flow the
     gradient is the symmetric subgradient 0.
     """
-    v = jnp.asarray(v_D)
-    r = _safe_sqrt(v[1] ** 2 + v[2] ** 2)
-    return _safe_atan2(r, v[0])
+    vx, vy, vz = components(v_D)
+    r = _safe_sqrt(vy**2 + vz**2)
+    return _safe_atan2(r, vx)
 
 
 def seed_angles(v_D: Float[ArrayLike, "3"]) -> tuple[Scalar, Scalar]:
@@ -124,7 +125,7 @@ def seed_angles(v_D: Float[ArrayLike, "3"]) -> tuple[Scalar, Scalar]:
     **Returns:** `(alpha1, beta1)` in rad.
     """
     v = jnp.asarray(v_D)
-    vy, vz = v[1], v[2]
+    _, vy, vz = components(v)
     # atan(vz / vy) == atan2(s vz, s vy) with s = sign(vy): defined (+-pi/2) at vy = 0.
     s = jnp.where(vy < 0.0, -1.0, 1.0)
     beta1 = _safe_atan2(s * vz, s * vy)
@@ -165,8 +166,8 @@ def glide_plane_angle_of_attack(v_D: Float[ArrayLike, "3"]) -> Scalar:
 
     **Returns:** the angle.
     """
-    v = jnp.asarray(v_D)
-    return _safe_atan2(v[1], v[0])
+    vx, vy, _ = components(v_D)
+    return _safe_atan2(vy, vx)
 
 
 def smooth_sideslip(v_D: Float[ArrayLike, "3"]) -> Scalar:
@@ -180,9 +181,9 @@ def smooth_sideslip(v_D: Float[ArrayLike, "3"]) -> Scalar:
 
     **Returns:** the sideslip angle.
     """
-    v = jnp.asarray(v_D)
+    vx, vy, vz = components(v_D)
     # atan2(v_z, sqrt(v_x^2 + v_y^2)) == asin(v_z / |v|), with bounded derivatives.
-    return _safe_atan2(v[2], _safe_sqrt(v[0] ** 2 + v[1] ** 2))
+    return _safe_atan2(vz, _safe_sqrt(vx**2 + vy**2))
 
 
 # ---------------------------------------------------------------- monomial naming
@@ -473,11 +474,12 @@ class AbstractCanopyAero(eqx.Module):
 
         **Returns:** `(F, M_O)`, each of shape `(3,)` (N, N m).
         """
-        v_D = jnp.asarray(v_rel_O) + jnp.cross(jnp.asarray(omega), self.r_D)
+        v_D = jnp.asarray(v_rel_O) + cross3(omega, self.r_D)
         q = 0.5 * rho * jnp.dot(v_D, v_D)
         C = self.coefficients(v_D, delta, delta_delta)
-        F = -q * self.S * C[:3]
-        M = jnp.cross(self.r_D, F) + q * self.S * self.L * C[3:]
+        C_F, C_M = jnp.split(C, 2)
+        F = -q * self.S * C_F
+        M = cross3(self.r_D, F) + q * self.S * self.L * C_M
         return F, M
 
     def wrench(

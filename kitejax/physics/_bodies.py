@@ -40,6 +40,7 @@ from jaxtyping import Array, ArrayLike, Float
 from .._custom_types import Vec3, Vec6
 from .._params import ParamRef
 from ._frames import skew
+from ._vec import cross3
 
 __all__ = [
     "LAMBDA_NAMES",
@@ -448,9 +449,9 @@ STATE_LABELS: tuple[str, ...] = ("u", "v", "w", "p", "q", "r")
 
 def kirchhoff_coriolis(p: Vec6, nu: Vec6) -> Vec6:
     """`C(p, [v; w]) = [w x p_l; w x p_a + v x p_l]` (MODEL.md 2)."""
-    v, w = nu[:3], nu[3:]
-    pl, pa = p[:3], p[3:]
-    return jnp.concatenate([jnp.cross(w, pl), jnp.cross(w, pa) + jnp.cross(v, pl)])
+    v, w = jnp.split(nu, 2)
+    pl, pa = jnp.split(p, 2)
+    return jnp.concatenate([cross3(w, pl), cross3(w, pa) + cross3(v, pl)])
 
 
 def kirchhoff_rhs(
@@ -467,7 +468,8 @@ def kirchhoff_rhs(
     as for [`kirchhoff_accelerations`][]); a multibody assembly adds the attachment
     forces to it before solving.
     """
-    nu_r = jnp.concatenate([nu[:3] - w_b, nu[3:]])
+    v, w = jnp.split(nu, 2)
+    nu_r = jnp.concatenate([v - w_b, w])
     return (
         tau
         - kirchhoff_coriolis(M_RB @ nu, nu)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Array, ArrayLike, Float, Mat3, Quat, Scalar, Vec3
+from ._vec import components, cross3
 
 __all__ = [
     "dcm_to_euler321",
@@ -81,6 +82,12 @@ def skew(v: Float[ArrayLike, "3"]) -> Mat3:
     )
 
 
+def _scalar_vector(q):
+    # `q[0], q[1:]` as one split (one concatenation in reverse mode).
+    w, v = jnp.split(q, [1])
+    return jnp.squeeze(w, 0), v
+
+
 def quat_multiply(p: Float[ArrayLike, "4"], q: Float[ArrayLike, "4"]) -> Quat:
     """Hamilton product `p ⊗ q` of scalar-first quaternions.
 
@@ -93,10 +100,10 @@ def quat_multiply(p: Float[ArrayLike, "4"], q: Float[ArrayLike, "4"]) -> Quat:
     """
     p = jnp.asarray(p)
     q = jnp.asarray(q)
-    pw, pv = p[0], p[1:]
-    qw, qv = q[0], q[1:]
+    pw, pv = _scalar_vector(p)
+    qw, qv = _scalar_vector(q)
     w = pw * qw - jnp.dot(pv, qv)
-    v = pw * qv + qw * pv + jnp.cross(pv, qv)
+    v = pw * qv + qw * pv + cross3(pv, qv)
     return jnp.concatenate([w[None], v])
 
 
@@ -162,7 +169,7 @@ def quat_to_dcm(q: Float[ArrayLike, "4"]) -> Mat3:
     **Returns:** the (3, 3) rotation matrix mapping body components to NED components.
     """
     q = jnp.asarray(q)
-    w, x, y, z = q[0], q[1], q[2], q[3]
+    w, x, y, z = components(q)
     s = 2.0 / jnp.dot(q, q)
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z

@@ -41,6 +41,7 @@ from ..physics._frames import (
     quat_to_dcm,
     seed_angles_from_quat,
 )
+from ..physics._vec import components, cross3
 from ..physics._wind import AbstractWind, NoWind
 from ._base import AbstractSystem, ParamRef
 
@@ -335,27 +336,28 @@ class PreparedCanopyPayload(eqx.Module):
         """The intermediate quantities of the vector field at one instant (a dict:
         `R`, `qn`, `h`, `rho`, `ctrl`, `v_rel`, `w_b`, `vel_ned`, `F_a`, `M_a`,
         `g_b`, `nu_dot`, `q_dot`)."""
-        pos, q, nu = y[:3], y[3:7], y[7:13]
-        v, w = nu[:3], nu[3:]
+        # One split of the state (its transpose is one concatenation).
+        pos, q, nu = jnp.split(y, [3, 7])
+        v, w = jnp.split(nu, 2)
         qn = q / jnp.linalg.norm(q)
         R = quat_to_dcm(qn)
-        h = -pos[2]
+        h = -components(pos)[2]
         W = self.wind.velocity(h)
         dWdh = self.wind.gradient(h)
         w_b = R.T @ W
         vel_ned = R @ v
         h_dot = -vel_ned[2]
-        w_b_dot = -jnp.cross(w, w_b) + (R.T @ dWdh) * h_dot
+        w_b_dot = -cross3(w, w_b) + (R.T @ dWdh) * h_dot
         rho = self.atmosphere.density(h)
         if controls is None:
             ctrl = jnp.zeros(2, y.dtype)
         else:
             ctrl = jnp.asarray(controls(t), y.dtype)
         v_rel = v - w_b
-        F_a, M_a = self.aero.wrench(v_rel, w, rho, ctrl[0], ctrl[1])
+        F_a, M_a = self.aero.wrench(v_rel, w, rho, *components(ctrl))
         g_b = R.T @ jnp.array([0.0, 0.0, 1.0], y.dtype) * self.g
         F_g = self.mass * g_b
-        M_g = jnp.cross(self.r_c, F_g)
+        M_g = cross3(self.r_c, F_g)
         tau = jnp.concatenate([F_a + F_g, M_a + M_g])
         rhs = kirchhoff_rhs(self.M_RB, self.Lam, nu, w_b, w_b_dot, tau)
         nu_dot = jax.scipy.linalg.cho_solve((self.chol, True), rhs)
