@@ -181,6 +181,15 @@ class FitResult:
     def as_dict(self) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.names, self.values, strict=True)}
 
+    def __getstate__(self) -> dict:
+        """Pickle without `extra["problem"]`: the compiled residual problem holds
+        local functions (parameter accessors) and is rebuilt by a new [`fit`][]
+        when needed; everything else (values, covariance, residuals, the fitted
+        system, `free_specs`, so [`profile_interval`][] too) survives a round trip."""
+        state = dict(self.__dict__)
+        state["extra"] = {k: v for k, v in self.extra.items() if k != "problem"}
+        return state
+
 
 def fit(
     system: AbstractSystem,

@@ -200,3 +200,21 @@ def test_cli_fit_profile_writes_intervals_into_fit_json(tmp_path, capsys):
     assert isinstance(row["holds_truth"], bool) and "truth" in prof
     for p in prof["points"]:
         assert p["status"] == "converged", p
+
+
+def test_fit_result_pickles_and_profiles_after_loading(decay_fit):
+    """A FitResult survives pickle (without its compiled problem) and a profile from
+    the loaded result equals one from the original."""
+    import pickle
+
+    res, _ = decay_fit
+    assert "problem" in res.extra
+    back = pickle.loads(pickle.dumps(res))
+    assert "problem" not in back.extra and "problem" in res.extra
+    assert back.names == res.names and back.status == res.status
+    np.testing.assert_array_equal(back.values, res.values)
+    np.testing.assert_array_equal(back.uncertainty.covariance, res.uncertainty.covariance)
+    np.testing.assert_array_equal(back.jacobian, res.jacobian)
+    a = profile_interval(res, "k", levels=(1.0,), decrement_tol=1e-6)
+    b = profile_interval(back, "k", levels=(1.0,), decrement_tol=1e-6)
+    assert b["intervals"][1.0] == pytest.approx(a["intervals"][1.0], rel=1e-10)
