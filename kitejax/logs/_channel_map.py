@@ -845,7 +845,22 @@ def read_csv_text(
     else:
         cmap = load_channel_map(channel_map)
     table = _read_table(path, text, cmap.delimiter, cmap.comment)
-    # check every referenced column exists before anything else (one clear message)
+    _check_columns(table, cmap, path)
+    idx = _kept_rows(table, cmap)
+    t = _time_stamps(table, cmap, idx, path)
+    channels = {
+        spec.name: _read_channel(table, cmap, spec, idx, t, path)
+        for spec in cmap.channels
+    }
+    meta = dict(cmap.meta)
+    meta["map"] = cmap.path
+    if cmap.phase_column is not None:
+        meta.update(_phase_changes(table, cmap, idx, t))
+    return FlightLog(channels=channels, source=path, meta=meta)
+
+
+def _check_columns(table: _Table, cmap: ChannelMap, path: str) -> None:
+    """Stage: every referenced column exists (one message listing all missing)."""
     missing = []
     for spec in cmap.channels:
         for col in spec.columns:
@@ -860,15 +875,25 @@ def read_csv_text(
             f"{path}: missing column(s) " + "; ".join(missing) + f". Columns in the "
             f"file: {table.header}"
         )
+
+
+def _kept_rows(table: _Table, cmap: ChannelMap) -> np.ndarray:
+    """Stage: indices of the rows the filters keep (and, with `duplicates =
+    "drop-identical"`, not repeating the previous row exactly)."""
     keep = _apply_filters(table, cmap)
-    t_all = table.numbers(cmap.time_column, cmap.time_where)
-    lines = table.lines
     if cmap.duplicates == "drop-identical":
         same = np.zeros(len(table.rows), dtype=bool)
         for i in range(1, len(table.rows)):
             same[i] = table.rows[i] == table.rows[i - 1]
         keep &= ~same
-    idx = np.flatnonzero(keep)
+    return np.flatnonzero(keep)
+
+
+def _time_stamps(table: _Table, cmap: ChannelMap, idx: np.ndarray, path: str):
+    """Stage: the kept rows' times in s (unit, offset, zero), checked to be numbers
+    and strictly increasing (the CSV lines named otherwise)."""
+    lines = table.lines
+    t_all = table.numbers(cmap.time_column, cmap.time_where)
     t = t_all[idx] * UNITS[cmap.time_unit][1] + cmap.time_offset
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
@@ -896,57 +921,48 @@ def read_csv_text(
             + (f" and {bad.size - 5} more" if bad.size > 5 else "")
             + hint
         )
-    if cmap.time_zero == "first":
-        t = t - t[0]
-    channels = {}
-    for spec in cmap.channels:
-        raw = np.stack(
-            [table.numbers(c, spec.columns_where)[idx] for c in spec.columns], 1
+    return t - t[0] if cmap.time_zero == "first" else t
+
+
+def _read_channel(table, cmap, spec: ChannelSpec, idx, t, path: str) -> Channel:
+    """Stage: one map entry's [`Channel`][] (rows where any component is present)."""
+    raw = np.stack([table.numbers(c, spec.columns_where)[idx] for c in spec.columns], 1)
+    if spec.hold == "drop":
+        rep = np.zeros(raw.shape[0], dtype=bool)
+        rep[1:] = np.all(raw[1:] == raw[:-1], axis=1)
+        raw = np.where(rep[:, None], np.nan, raw)
+    if np.all(np.isnan(raw)):
+        raise ConfigError(
+            f"{spec.where}: channel {spec.name!r} is all NaN in {path} (columns "
+            f"{list(spec.columns)}" + (" after the row filter)" if cmap.filters else ")")
         )
-        if spec.hold == "drop":
-            rep = np.zeros(raw.shape[0], dtype=bool)
-            rep[1:] = np.all(raw[1:] == raw[:-1], axis=1)
-            raw = np.where(rep[:, None], np.nan, raw)
-        if np.all(np.isnan(raw)):
-            raise ConfigError(
-                f"{spec.where}: channel {spec.name!r} is all NaN in {path} (columns "
-                f"{list(spec.columns)}"
-                + (" after the row filter)" if cmap.filters else ")")
-            )
-        values = _convert(spec, raw, cmap.meta)
-        present = ~np.all(np.isnan(values), axis=1)
-        d = values.shape[1]
-        if spec.kind.startswith("output:"):
-            si_units = tuple(_SI[UNITS[u][0]] for u in spec.units)
-        else:
-            si_units = ()
-        meta = {}
-        if spec.kind == "pressure" and "ground_altitude_msl" in cmap.meta:
-            meta["ground_altitude_msl"] = cmap.meta["ground_altitude_msl"]
-        try:
-            channels[spec.name] = Channel(
-                name=spec.name,
-                kind=spec.kind,
-                t=t[present],
-                values=values[present],
-                components=spec.components,
-                units=si_units,
-                sigma=None if spec.sigma is None else np.array(spec.sigma)[:d],
-                markov_sigma=None
-                if spec.markov_sigma is None
-                else np.array(spec.markov_sigma)[:d],
-                markov_tau=spec.markov_tau,
-                sensor=spec.sensor,
-                latency=spec.latency,
-                meta=meta,
-            )
-        except ValueError as e:
-            raise ConfigError(f"{spec.where}: {e}") from None
-    meta = dict(cmap.meta)
-    meta["map"] = cmap.path
-    if cmap.phase_column is not None:
-        meta.update(_phase_changes(table, cmap, idx, t))
-    return FlightLog(channels=channels, source=path, meta=meta)
+    values = _convert(spec, raw, cmap.meta)
+    present = ~np.all(np.isnan(values), axis=1)
+    d = values.shape[1]
+    si_units = ()
+    if spec.kind.startswith("output:"):
+        si_units = tuple(_SI[UNITS[u][0]] for u in spec.units)
+    meta = {}
+    if spec.kind == "pressure" and "ground_altitude_msl" in cmap.meta:
+        meta["ground_altitude_msl"] = cmap.meta["ground_altitude_msl"]
+    markov = None if spec.markov_sigma is None else np.array(spec.markov_sigma)[:d]
+    try:
+        return Channel(
+            name=spec.name,
+            kind=spec.kind,
+            t=t[present],
+            values=values[present],
+            components=spec.components,
+            units=si_units,
+            sigma=None if spec.sigma is None else np.array(spec.sigma)[:d],
+            markov_sigma=markov,
+            markov_tau=spec.markov_tau,
+            sensor=spec.sensor,
+            latency=spec.latency,
+            meta=meta,
+        )
+    except ValueError as e:
+        raise ConfigError(f"{spec.where}: {e}") from None
 
 
 def _phase_changes(table: _Table, cmap: ChannelMap, idx: np.ndarray, t) -> dict:
