@@ -179,44 +179,8 @@ class Channel:
                 f"channel name must be a non-empty string, got {self.name!r}"
             )
         where = f"channel {self.name!r}"
-        d_kind = kind_dimension(self.kind)
-        t = np.array(self.t, dtype=np.float64)
-        if t.ndim != 1:
-            raise ValueError(f"{where}: t must be 1-D, got shape {t.shape}")
-        values = np.array(self.values, dtype=np.float64)
-        if values.ndim == 1:
-            values = values[:, None]
-        if values.ndim != 2 or values.shape[0] != t.shape[0]:
-            raise ValueError(
-                f"{where}: values must have shape ({t.shape[0]}, d), got {values.shape}"
-            )
+        t, values = _checked_samples(where, self.kind, self.t, self.values)
         d = values.shape[1]
-        if d_kind is not None and d != d_kind:
-            raise ValueError(
-                f"{where}: kind {self.kind!r} has {d_kind} components, got {d}"
-            )
-        if t.shape[0] == 0:
-            raise ValueError(f"{where}: no samples")
-        bad = np.flatnonzero(~np.isfinite(t))
-        if bad.size:
-            raise ValueError(
-                f"{where}: non-finite time stamps at samples {bad[:10].tolist()}"
-            )
-        dt = np.diff(t)
-        bad = np.flatnonzero(dt <= 0)
-        if bad.size:
-            pairs = ", ".join(
-                f"{i}->{i + 1} (t={t[i]:.6g}, {t[i + 1]:.6g})" for i in bad[:5]
-            )
-            kind = "duplicate" if np.all(dt[bad] == 0) else "non-increasing"
-            raise ValueError(
-                f"{where}: {kind} time stamps at samples {pairs}"
-                + (f" and {bad.size - 5} more" if bad.size > 5 else "")
-            )
-        if np.all(np.isnan(values)):
-            raise ValueError(f"{where}: all values are NaN")
-        if np.any(np.isinf(values)):
-            raise ValueError(f"{where}: infinite values (use NaN for gaps)")
         comps, units = default_components(self.kind, d)
         components = tuple(self.components) or comps
         units_ = tuple(self.units) or units
@@ -231,45 +195,20 @@ class Channel:
             if not np.all(np.isfinite(sigma) & (sigma > 0)):
                 raise ValueError(f"{where}: sigma must be finite and > 0, got {sigma}")
             sigma.setflags(write=False)
-        markov_sigma, markov_tau = None, None
-        if self.markov_sigma is not None:
-            markov_sigma = np.broadcast_to(
-                np.array(self.markov_sigma, dtype=np.float64), (d,)
-            ).copy()
-            if not np.all(np.isfinite(markov_sigma) & (markov_sigma >= 0)):
-                raise ValueError(
-                    f"{where}: markov_sigma must be finite and >= 0, got {markov_sigma}"
-                )
-            if sigma is None:
-                raise ValueError(
-                    f"{where}: markov_sigma needs the white-noise sigma of the channel"
-                )
-            tau = None if self.markov_tau is None else float(self.markov_tau)
-            if tau is None or not (math.isfinite(tau) and tau > 0):
-                raise ValueError(
-                    f"{where}: markov_sigma needs markov_tau > 0 (s), got "
-                    f"{self.markov_tau!r}"
-                )
-            markov_sigma.setflags(write=False)
-            markov_tau = tau
-        elif self.markov_tau is not None:
-            raise ValueError(f"{where}: markov_tau given without markov_sigma")
+        markov_sigma, markov_tau = _checked_markov(
+            where, d, sigma, self.markov_sigma, self.markov_tau
+        )
         if self.sensor is not None and not isinstance(self.sensor, SensorPlacement):
             raise ValueError(f"{where}: sensor must be a SensorPlacement")
         latency = float(self.latency)
         if not math.isfinite(latency):
             raise ValueError(f"{where}: latency must be finite, got {self.latency!r}")
-        t.setflags(write=False)
-        values.setflags(write=False)
-        object.__setattr__(self, "t", t)
-        object.__setattr__(self, "values", values)
-        object.__setattr__(self, "components", components)
-        object.__setattr__(self, "units", units_)
-        object.__setattr__(self, "sigma", sigma)
-        object.__setattr__(self, "markov_sigma", markov_sigma)
-        object.__setattr__(self, "markov_tau", markov_tau)
-        object.__setattr__(self, "latency", latency)
-        object.__setattr__(self, "meta", dict(self.meta))
+        for name, value in (
+            ("t", t), ("values", values), ("components", components),
+            ("units", units_), ("sigma", sigma), ("markov_sigma", markov_sigma),
+            ("markov_tau", markov_tau), ("latency", latency), ("meta", dict(self.meta)),
+        ):  # fmt: skip
+            object.__setattr__(self, name, value)
 
     @property
     def dim(self) -> int:
@@ -413,3 +352,69 @@ class FlightLog:
         lines = [f"FlightLog({self.source!r}, {len(self.channels)} channels)"]
         lines += [f"  {ch!r}" for ch in self.channels.values()]
         return "\n".join(lines)
+
+
+def _checked_samples(where: str, kind: str, t, values):
+    """A channel's `(t, values)` as read-only float64 arrays `(N,)`, `(N, d)`: 1-D,
+    finite, strictly increasing times; `d` matching the kind; values not all NaN and
+    never infinite (NaN marks a gap)."""
+    d_kind = kind_dimension(kind)
+    t = np.array(t, dtype=np.float64)
+    if t.ndim != 1:
+        raise ValueError(f"{where}: t must be 1-D, got shape {t.shape}")
+    values = np.array(values, dtype=np.float64)
+    if values.ndim == 1:
+        values = values[:, None]
+    if values.ndim != 2 or values.shape[0] != t.shape[0]:
+        raise ValueError(
+            f"{where}: values must have shape ({t.shape[0]}, d), got {values.shape}"
+        )
+    d = values.shape[1]
+    if d_kind is not None and d != d_kind:
+        raise ValueError(f"{where}: kind {kind!r} has {d_kind} components, got {d}")
+    if t.shape[0] == 0:
+        raise ValueError(f"{where}: no samples")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ValueError(
+            f"{where}: non-finite time stamps at samples {bad[:10].tolist()}"
+        )
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        pairs = ", ".join(f"{i}->{i + 1} (t={t[i]:.6g}, {t[i + 1]:.6g})" for i in bad[:5])
+        what = "duplicate" if np.all(dt[bad] == 0) else "non-increasing"
+        raise ValueError(
+            f"{where}: {what} time stamps at samples {pairs}"
+            + (f" and {bad.size - 5} more" if bad.size > 5 else "")
+        )
+    if np.all(np.isnan(values)):
+        raise ValueError(f"{where}: all values are NaN")
+    if np.any(np.isinf(values)):
+        raise ValueError(f"{where}: infinite values (use NaN for gaps)")
+    t.setflags(write=False)
+    values.setflags(write=False)
+    return t, values
+
+
+def _checked_markov(where: str, d: int, sigma, markov_sigma, markov_tau):
+    """`(markov_sigma (d,) read-only or None, markov_tau float or None)`, checked:
+    finite and >= 0, with the white `sigma` and a positive `markov_tau`."""
+    if markov_sigma is None:
+        if markov_tau is not None:
+            raise ValueError(f"{where}: markov_tau given without markov_sigma")
+        return None, None
+    ms = np.broadcast_to(np.array(markov_sigma, dtype=np.float64), (d,)).copy()
+    if not np.all(np.isfinite(ms) & (ms >= 0)):
+        raise ValueError(f"{where}: markov_sigma must be finite and >= 0, got {ms}")
+    if sigma is None:
+        raise ValueError(
+            f"{where}: markov_sigma needs the white-noise sigma of the channel"
+        )
+    tau = None if markov_tau is None else float(markov_tau)
+    if tau is None or not (math.isfinite(tau) and tau > 0):
+        raise ValueError(
+            f"{where}: markov_sigma needs markov_tau > 0 (s), got {markov_tau!r}"
+        )
+    ms.setflags(write=False)
+    return ms, tau
