@@ -63,45 +63,6 @@ def _f(x):
 def fit_summary(result, *, inputs: dict | None = None) -> dict:
     """The content of `fit.json` as a plain dict."""
     u = result.uncertainty
-    m = result.n_physical
-    params = []
-    for i in range(m):
-        d = dict(
-            name=result.names[i],
-            kind=result.kinds[i],
-            value=_f(result.values[i]),
-            start=_f(result.start[i]),
-        )
-        if u is not None:
-            d.update(
-                std=_f(u.std[i]),
-                std_coloured=_f(u.std_coloured[i]),
-                ci95=[_f(u.ci95[i, 0]), _f(u.ci95[i, 1])],
-            )
-        d.update(_extras(result, i))
-        params.append(d)
-    channels = []
-    for k, rec in enumerate(result.records):
-        for c in result.channel_names[k]:
-            ch = rec.log[c]
-            mets = channel_metrics(
-                ch.values, result.predictions[k][c], result.residuals[k][c]
-            )
-            for j, mt in enumerate(mets):
-                channels.append(
-                    dict(
-                        record=k,
-                        channel=c,
-                        kind=ch.kind,
-                        component=ch.components[j],
-                        unit=ch.units[j],
-                        n=mt["n"],
-                        sigma=_f(result.sigma[k][c][j]),
-                        rms=_f(mt["rms"]),
-                        r2=_f(mt["r2"]),
-                        tic=_f(mt["tic"]),
-                    )
-                )
     out = dict(
         status=result.status,
         message=result.message,
@@ -116,46 +77,101 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
             dict(source=r.log.source, y0=[_f(v) for v in result.y0s[k]])
             for k, r in enumerate(result.records)
         ],
-        parameters=params,
+        parameters=_parameter_rows(result),
         warnings=list(result.warnings),
-        channels=channels,
+        channels=_channel_rows(result),
         convergence_log=[{k: _jsonable(v) for k, v in h.items()} for h in result.history],
     )
     if u is not None:
-        names = u.names
         out["correlation"] = dict(
-            names=names,
+            names=u.names,
             matrix=[[_f(x) for x in row] for row in u.correlation],
             flagged=[dict(a=a, b=b, r=_f(r)) for a, b, r in u.high_correlations],
         )
-        out["identifiability"] = dict(
-            condition_number=_f(u.condition_number),
-            singular_values=[_f(s) for s in u.singular_values],
-            null_directions=[
-                [dict(name=n, coefficient=_f(c)) for n, c in d] for d in u.null_directions
-            ],
-            warnings=list(u.warnings),
-            coloured_lag_windows=dict(u.lags),
-            # the weakest combinations of the system parameters, named (relative
-            # changes; see kitejax.identify._uncertainty.weak_combinations)
-            combinations=[
-                dict(
-                    relative_std=_f(c["relative_std"]),
-                    identifiable=c["identifiable"],
-                    terms=[
-                        dict(name=n, coefficient=_f(co), scale=_f(sc))
-                        for n, co, sc in c["terms"]
-                    ],
-                )
-                for c in getattr(u, "combinations", [])
-            ],
-        )
+        out["identifiability"] = _identifiability(u)
     if inputs:
         out["inputs"] = {k: os.fspath(v) for k, v in inputs.items() if v is not None}
     # Every fitted number (all system parameters, per record t0, y0, calibration), so
     # that `kitejax predict` rebuilds the fitted model whatever the free names were.
     out["fitted"] = fitted_values(result)
     return out
+
+
+def _parameter_rows(result) -> list[dict]:
+    """fit.json `parameters`: value, start, standard errors and extras of each
+    physical free parameter."""
+    u = result.uncertainty
+    params = []
+    for i in range(result.n_physical):
+        d = dict(
+            name=result.names[i],
+            kind=result.kinds[i],
+            value=_f(result.values[i]),
+            start=_f(result.start[i]),
+        )
+        if u is not None:
+            d.update(
+                std=_f(u.std[i]),
+                std_coloured=_f(u.std_coloured[i]),
+                ci95=[_f(u.ci95[i, 0]), _f(u.ci95[i, 1])],
+            )
+        d.update(_extras(result, i))
+        params.append(d)
+    return params
+
+
+def _channel_rows(result) -> list[dict]:
+    """fit.json `channels`: per record, channel and component the noise level and
+    the fit metrics (RMS, R^2, Theil's inequality coefficient)."""
+    channels = []
+    for k, rec in enumerate(result.records):
+        for c in result.channel_names[k]:
+            ch = rec.log[c]
+            mets = channel_metrics(
+                ch.values, result.predictions[k][c], result.residuals[k][c]
+            )
+            channels.extend(
+                dict(
+                    record=k,
+                    channel=c,
+                    kind=ch.kind,
+                    component=ch.components[j],
+                    unit=ch.units[j],
+                    n=mt["n"],
+                    sigma=_f(result.sigma[k][c][j]),
+                    rms=_f(mt["rms"]),
+                    r2=_f(mt["r2"]),
+                    tic=_f(mt["tic"]),
+                )
+                for j, mt in enumerate(mets)
+            )
+    return channels
+
+
+def _identifiability(u) -> dict:
+    """fit.json `identifiability`: conditioning, null directions, warnings and the
+    weakest combinations of the system parameters, named (relative changes; see
+    kitejax.identify._uncertainty.weak_combinations)."""
+    return dict(
+        condition_number=_f(u.condition_number),
+        singular_values=[_f(s) for s in u.singular_values],
+        null_directions=[
+            [dict(name=n, coefficient=_f(c)) for n, c in d] for d in u.null_directions
+        ],
+        warnings=list(u.warnings),
+        coloured_lag_windows=dict(u.lags),
+        combinations=[
+            dict(
+                relative_std=_f(c["relative_std"]),
+                identifiable=c["identifiable"],
+                terms=[
+                    dict(name=n, coefficient=_f(co), scale=_f(sc))
+                    for n, co, sc in c["terms"]
+                ],
+            )
+            for c in getattr(u, "combinations", [])
+        ],
+    )
 
 
 def _extras(result, i: int) -> dict:
