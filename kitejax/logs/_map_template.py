@@ -583,6 +583,38 @@ def map_template(
 
 def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
     tunit, tnote = tu
+    L = _header_lines(path, delim, g) + _time_lines(g, tcol, tunit, tnote, dup, epoch)
+    guesses = [] if "GUESS" not in tnote else [f"time unit {tunit}"]
+    todos = int(tcol is None)
+    for c in g.chans:
+        L += _channel_lines(c, g)
+        todos += sum(u == "TODO" for u in c.units)
+        if "GUESS" in c.unit_note or "GUESS" in c.why:
+            guesses.append(f"{c.name}: {c.kind} in {', '.join(sorted(set(c.units)))}")
+    if not g.chans:
+        L += [
+            "# TODO: no channel recognised; describe at least one",
+            "[channels.TODO]",
+            'kind = "TODO"',
+            'columns = ["TODO"]',
+            'units = ["TODO"]',
+            "",
+        ]
+        todos += 1
+    unmapped = [g.ref(j) for j in range(len(names)) if j not in g.used]
+    L += _unmapped_lines(unmapped)
+    return MapTemplate(
+        text="\n".join(L) + "\n",
+        columns=list(names),
+        channels=[c.name for c in g.chans],
+        todos=todos,
+        unmapped=unmapped,
+        guesses=guesses,
+    )
+
+
+def _header_lines(path, delim, g) -> list[str]:
+    """The starter's comment header, `[csv]` and (for an lla frame) `[log]`."""
     L = [
         f"# Channel map STARTER for {os.path.basename(path)}, written by "
         "`kitejax map-template`.",
@@ -605,7 +637,12 @@ def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
             "fix; NED origin of the lla frame",
             "",
         ]
-    L += ["[time]"]
+    return L
+
+
+def _time_lines(g, tcol, tunit, tnote, dup, epoch) -> list[str]:
+    """The `[time]` table: column, unit and the guessed zero/duplicates options."""
+    L = ["[time]"]
     if tcol is None:
         L += ['column = "TODO"   # TODO: the time stamp column']
     else:
@@ -617,63 +654,48 @@ def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
         L += [
             'duplicates = "drop-identical"   # GUESS: the first rows repeat time stamps'
         ]
-    L += [""]
-    guesses = [] if "GUESS" not in tnote else [f"time unit {tunit}"]
-    todos = int(tcol is None)
-    for c in g.chans:
-        L += [f"# {c.why}", f"# {c.unit_note}", f"[channels.{c.name}]"]
-        L += [f'kind = "{c.kind}"']
-        if c.frame is not None:
-            L += [f'frame = "{c.frame}"']
-        L += [
-            f"columns = {_toml_list([g.ref(j) for j in c.cols])}",
-            f"units = {_toml_list(c.units)}",
-        ]
-        if c.hold:
-            L += ['hold = "drop"   # GUESS: fixes repeat between updates -> gaps']
-        L += [
-            "# sigma = 1.0        # white-noise std (SI), per component or one number",
-            "# latency = 0.0      # s",
-            f"# [channels.{c.name}.sensor]",
-            '# body = "canopy"',
-            "# position = [0.0, 0.0, 0.0]      # m, body axes, from the koush",
-            "# euler321_deg = [0.0, 0.0, 0.0]  # sensor axes in body axes",
-            "",
-        ]
-        todos += sum(u == "TODO" for u in c.units)
-        if "GUESS" in c.unit_note or "GUESS" in c.why:
-            guesses.append(f"{c.name}: {c.kind} in {', '.join(sorted(set(c.units)))}")
-    if not g.chans:
-        L += [
-            "# TODO: no channel recognised; describe at least one",
-            "[channels.TODO]",
-            'kind = "TODO"',
-            'columns = ["TODO"]',
-            'units = ["TODO"]',
-            "",
-        ]
-        todos += 1
-    unmapped = [g.ref(j) for j in range(len(names)) if j not in g.used]
-    if unmapped:
-        L += [
-            "# Columns not mapped (no guess; add channels for those you need,",
-            '# e.g. kind = "control" or "output:<key>"):',
-        ]
-        line = "#"
-        for u in unmapped:
-            if len(line) + len(u) + 2 > 88:
-                L.append(line)
-                line = "#"
-            line += f" {u},"
-        L.append(line.rstrip(","))
-    return MapTemplate(
-        text="\n".join(L) + "\n",
-        columns=list(names),
-        channels=[c.name for c in g.chans],
-        todos=todos,
-        unmapped=unmapped,
-        guesses=guesses,
-    )
+    return L + [""]
+
+
+def _channel_lines(c, g) -> list[str]:
+    """One guessed `[channels.NAME]` table with its commented-out noise/sensor keys."""
+    L = [f"# {c.why}", f"# {c.unit_note}", f"[channels.{c.name}]"]
+    L += [f'kind = "{c.kind}"']
+    if c.frame is not None:
+        L += [f'frame = "{c.frame}"']
+    L += [
+        f"columns = {_toml_list([g.ref(j) for j in c.cols])}",
+        f"units = {_toml_list(c.units)}",
+    ]
+    if c.hold:
+        L += ['hold = "drop"   # GUESS: fixes repeat between updates -> gaps']
+    return L + [
+        "# sigma = 1.0        # white-noise std (SI), per component or one number",
+        "# latency = 0.0      # s",
+        f"# [channels.{c.name}.sensor]",
+        '# body = "canopy"',
+        "# position = [0.0, 0.0, 0.0]      # m, body axes, from the koush",
+        "# euler321_deg = [0.0, 0.0, 0.0]  # sensor axes in body axes",
+        "",
+    ]
+
+
+def _unmapped_lines(unmapped) -> list[str]:
+    """Comment lines listing the columns no channel uses (wrapped at 88)."""
+    if not unmapped:
+        return []
+    L = [
+        "# Columns not mapped (no guess; add channels for those you need,",
+        '# e.g. kind = "control" or "output:<key>"):',
+    ]
+    line = "#"
+    for u in unmapped:
+        if len(line) + len(u) + 2 > 88:
+            L.append(line)
+            line = "#"
+        line += f" {u},"
+    L.append(line.rstrip(","))
+    return L
 
 
 def write_map_template(
