@@ -114,6 +114,22 @@ def read_planar_file(doc: TomlDoc) -> PlanarFile:
     keys, missing keys, wrong types and non-physical values.
     """
     root = doc.root()
+    _check_tables(doc, root)
+    system_sec = doc.section("system")
+    system_sec.get_str("kind", choices={"planar-parachute-load"})
+    system_sec.finish()
+    system = _read_system(doc, root)
+    initial = _read_initial(doc) if "initial" in root else None
+    t1, n_save, rtol, atol = None, 301, 1e-9, 1e-11
+    if "simulation" in root:
+        t1, n_save, rtol, atol = _read_simulation(doc, system)
+    return PlanarFile(
+        system=system, initial=initial, t1=t1, n_save=n_save, rtol=rtol, atol=atol
+    )
+
+
+def _check_tables(doc: TomlDoc, root: Section) -> None:
+    """Stage: only the allowed top-level tables, and tables only."""
     for table in root.keys():
         is_table = isinstance(root.data[table], dict)
         if table not in _ALLOWED_TABLES:
@@ -127,10 +143,11 @@ def read_planar_file(doc: TomlDoc) -> PlanarFile:
             raise doc.error(
                 f"'{table}' must be a table, got {root.data[table]!r}", None, table
             )
-    system_sec = doc.section("system")
-    system_sec.get_str("kind", choices={"planar-parachute-load"})
-    system_sec.finish()
 
+
+def _read_system(doc: TomlDoc, root: Section) -> PlanarParachuteLoad:
+    """Stage: the system from exactly one of `[parameters]` (dimensionless, with
+    optional `[reference]` scales) and `[dimensional]` (SI)."""
     has_dimless = "parameters" in root
     has_dim = "dimensional" in root
     if has_dimless == has_dim:
@@ -142,59 +159,57 @@ def read_planar_file(doc: TomlDoc) -> PlanarFile:
         sec = doc.section("parameters")
         params = _read_params(sec)
         sec.finish()
-        if "reference" in root:
-            ref = doc.section("reference")
-            scales = _read_scales(ref)
-            ref.finish()
-            system = PlanarParachuteLoad(**params, **scales)
-        else:
-            system = PlanarParachuteLoad(**params)
-    else:
-        if "reference" in root:
-            raise doc.error(
-                "[reference] goes with [parameters]; [dimensional] carries r, rho, g "
-                "itself",
-                "reference",
-            )
-        sec = doc.section("dimensional")
-        params = _read_params(sec)
-        scales = _read_scales(sec)
-        sec.finish()
-        system = PlanarParachuteLoad.from_si(**params, **scales)
+        if "reference" not in root:
+            return PlanarParachuteLoad(**params)
+        ref = doc.section("reference")
+        scales = _read_scales(ref)
+        ref.finish()
+        return PlanarParachuteLoad(**params, **scales)
+    if "reference" in root:
+        raise doc.error(
+            "[reference] goes with [parameters]; [dimensional] carries r, rho, g itself",
+            "reference",
+        )
+    sec = doc.section("dimensional")
+    params = _read_params(sec)
+    scales = _read_scales(sec)
+    sec.finish()
+    return PlanarParachuteLoad.from_si(**params, **scales)
 
-    initial = None
-    if "initial" in root:
-        ini = doc.section("initial")
-        alpha = ini.get_float("alpha_deg", lower=-90.0, upper=90.0)
-        beta = ini.get_float("beta_deg", 0.0, lower=-90.0, upper=90.0)
-        rate = ini.get_float("theta_rate_deg", 0.0)
-        speed = ini.get_float("speed_ratio", 1.0, positive=True)
-        ini.finish()
-        initial = (math.radians(alpha), math.radians(beta), math.radians(rate), speed)
 
+def _read_initial(doc: TomlDoc) -> tuple[float, float, float, float]:
+    """Stage: `[initial]` as `(alpha, beta (rad), theta rate (rad/s), speed ratio)`."""
+    ini = doc.section("initial")
+    alpha = ini.get_float("alpha_deg", lower=-90.0, upper=90.0)
+    beta = ini.get_float("beta_deg", 0.0, lower=-90.0, upper=90.0)
+    rate = ini.get_float("theta_rate_deg", 0.0)
+    speed = ini.get_float("speed_ratio", 1.0, positive=True)
+    ini.finish()
+    return (math.radians(alpha), math.radians(beta), math.radians(rate), speed)
+
+
+def _read_simulation(doc: TomlDoc, system: PlanarParachuteLoad):
+    """Stage: `[simulation]` as `(t1 (s) or None, n_save, rtol, atol)`; `t1` in
+    seconds needs SI scales, `tau1` is dimensionless."""
+    sim = doc.section("simulation")
+    if "t1" in sim and "tau1" in sim:
+        raise sim.error("give t1 (s) or tau1 (dimensionless), not both", "tau1")
     t1 = None
-    n_save, rtol, atol = 301, 1e-9, 1e-11
-    if "simulation" in root:
-        sim = doc.section("simulation")
-        if "t1" in sim and "tau1" in sim:
-            raise sim.error("give t1 (s) or tau1 (dimensionless), not both", "tau1")
-        if "t1" in sim:
-            if not system.is_dimensional:
-                raise sim.error(
-                    "t1 is in seconds and needs SI scales ([reference] or "
-                    "[dimensional]); use tau1 for a dimensionless system",
-                    "t1",
-                )
-            t1 = sim.get_float("t1", positive=True)
-        elif "tau1" in sim:
-            t1 = sim.get_float("tau1", positive=True) * float(system.time_scale())
-        n_save = sim.get_int("n_save", 301, minimum=2)
-        rtol = sim.get_float("rtol", 1e-9, positive=True)
-        atol = sim.get_float("atol", 1e-11, positive=True)
-        sim.finish()
-    return PlanarFile(
-        system=system, initial=initial, t1=t1, n_save=n_save, rtol=rtol, atol=atol
-    )
+    if "t1" in sim:
+        if not system.is_dimensional:
+            raise sim.error(
+                "t1 is in seconds and needs SI scales ([reference] or "
+                "[dimensional]); use tau1 for a dimensionless system",
+                "t1",
+            )
+        t1 = sim.get_float("t1", positive=True)
+    elif "tau1" in sim:
+        t1 = sim.get_float("tau1", positive=True) * float(system.time_scale())
+    n_save = sim.get_int("n_save", 301, minimum=2)
+    rtol = sim.get_float("rtol", 1e-9, positive=True)
+    atol = sim.get_float("atol", 1e-11, positive=True)
+    sim.finish()
+    return t1, n_save, rtol, atol
 
 
 def from_toml(doc: TomlDoc) -> PlanarParachuteLoad:
