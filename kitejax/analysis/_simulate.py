@@ -20,6 +20,7 @@ from jaxtyping import Array, Bool, Float
 
 from ..systems._base import AbstractSystem
 from ._adjoint import DiscreteAdjoint, discrete_solve
+from ._interp_adjoint import InterpolatedAdjoint, interpolated_solve
 
 __all__ = ["Trajectory", "simulate"]
 
@@ -59,7 +60,7 @@ class Trajectory(eqx.Module):
 
 
 def _make_adjoint(adjoint):
-    if isinstance(adjoint, diffrax.AbstractAdjoint):
+    if isinstance(adjoint, (diffrax.AbstractAdjoint, InterpolatedAdjoint)):
         return adjoint
     if adjoint == "recursive":
         return diffrax.RecursiveCheckpointAdjoint()
@@ -69,9 +70,11 @@ def _make_adjoint(adjoint):
         return diffrax.DirectAdjoint()
     if adjoint == "discrete":
         return DiscreteAdjoint()
+    if adjoint == "interpolated":
+        return InterpolatedAdjoint()
     raise ValueError(
-        f"adjoint must be 'recursive', 'forward', 'direct', 'discrete' or a diffrax "
-        f"adjoint, got {adjoint!r}"
+        f"adjoint must be 'recursive', 'forward', 'direct', 'discrete', "
+        f"'interpolated', a kj.InterpolatedAdjoint or a diffrax adjoint, got {adjoint!r}"
     )
 
 
@@ -88,8 +91,9 @@ def simulate(
     atol: float | Array = 1e-10,
     dt0: float | None = None,
     max_steps: int = 100_000,
-    adjoint: Literal["recursive", "forward", "direct", "discrete"]
-    | diffrax.AbstractAdjoint = "recursive",
+    adjoint: Literal["recursive", "forward", "direct", "discrete", "interpolated"]
+    | diffrax.AbstractAdjoint
+    | InterpolatedAdjoint = "recursive",
     stop_at_ground: bool = True,
     jump_ts: Float[Array, " jumps"] | None = None,
 ) -> Trajectory:
@@ -115,7 +119,11 @@ def simulate(
       `"discrete"` (reverse mode by a hand-written discrete adjoint: keeps the state
       at every accepted step, `max_steps` states of memory, and sweeps back once over
       the accepted steps; the same gradient as `"recursive"`, faster; explicit
-      Runge-Kutta solvers only; no derivatives with respect to the times).
+      Runge-Kutta solvers only; no derivatives with respect to the times), or
+      `"interpolated"` / `kj.InterpolatedAdjoint(rtol=..., atol=...)` (a continuous
+      adjoint integrated backward with its own adaptive steps on an interpolant of
+      the stored forward: the continuous problem's gradient to its tolerance, ~2x
+      faster than `"discrete"` on the canopy; same limits as `"discrete"`).
     - `stop_at_ground`: end the run when `system.termination_height` crosses zero.
     - `jump_ts`: times of known discontinuities (control steps) for the controller.
 
@@ -225,10 +233,10 @@ def _simulate_jit(
     if stop_at_ground and system.termination_height(t0, y0) is not None:
         event = diffrax.Event(_height, root_finder=optx.Newton(rtol=1e-10, atol=1e-10))
 
-    if isinstance(adjoint, DiscreteAdjoint):
+    if isinstance(adjoint, (DiscreteAdjoint, InterpolatedAdjoint)):
         return _simulate_discrete(
             system, y0, t0, t1, ts, controls, solver, rtol, atol, dt0, max_steps,
-            event is not None, jump_ts,
+            event is not None, jump_ts, adjoint,
         )  # fmt: skip
     controller = diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
     saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=ts), diffrax.SubSaveAt(t1=True)])
@@ -263,11 +271,16 @@ def _simulate_jit(
 
 
 def _simulate_discrete(system, y0, t0, t1, ts, controls, solver, *rest):
+    *rest, adjoint = rest
+    name = "interpolated" if isinstance(adjoint, InterpolatedAdjoint) else "discrete"
     if not isinstance(solver, diffrax.AbstractERK):
         raise ValueError(
-            f'adjoint="discrete" needs an explicit Runge-Kutta solver, got {solver!r}'
+            f'adjoint="{name}" needs an explicit Runge-Kutta solver, got {solver!r}'
         )
-    ys, t_end, y_end, ts, impacted, result, num_steps = discrete_solve(
+    if name == "interpolated":
+        rest = (*rest, adjoint)
+    solve = interpolated_solve if name == "interpolated" else discrete_solve
+    ys, t_end, y_end, ts, impacted, result, num_steps = solve(
         ((system, controls), y0), t0, t1, ts, solver, *rest
     )
     return Trajectory(
