@@ -3,20 +3,21 @@ r"""A continuous (optimise-then-discretise) adjoint for
 
 The forward pass is the discrete adjoint's (`_adjoint._forward`: diffrax's adaptive
 solve, run once without differentiation, keeping the state at every accepted step),
-followed by one pass over the accepted steps that evaluates the vector field at every
-step end (`max_steps` more states of memory). Together they give a cubic Hermite
-interpolant of the forward state on the forward's own grid (nodes `t_k`, `y_k`,
-`f_k`).
+`max_steps` states of memory). Those states are the nodes of the interpolant of the
+forward state in the backward pass: quintic Lagrange through the six nodes around a
+time, on the forward's own grid (no vector field at the nodes needed).
 
 The backward pass integrates the adjoint ODE in reversed time,
 
 $\lambda' = -(\partial f/\partial y)^T \lambda, \quad
 \mu' = -(\partial f/\partial \theta)^T \lambda,$
 
-from the end of the run to `t0` with its OWN adaptive steps and tolerances (Tsit5's
-tableau, first same as last, an integral controller on the error of `lambda`), reading
-the state from the Hermite interpolant: one VJP of the vector field per stage, with
-respect to the state and the differentiated leaves together. `lambda` jumps by the
+from the end of the run to `t0` with its OWN adaptive steps and tolerances (by default
+Dopri8's tableau: at the adjoint's tolerance an 8th-order method needs few more steps
+than the save times force, 13 new stages a step; an integral controller on the RMS
+error of `lambda`), reading the state from the interpolant of the stored forward: one
+VJP of the vector field per stage, with respect to the state and the differentiated
+leaves together. `lambda` jumps by the
 loss's cotangent at every save time (the steps are clipped to land on them and on
 `jump_ts`, keeping the step-size proposal across the jump); at the end `lambda(t0)` is
 the cotangent of `y0` and `mu(t0)` that of the parameters.
@@ -74,8 +75,12 @@ class InterpolatedAdjoint(eqx.Module):
 
     - `rtol`, `atol`: tolerances of the backward (adjoint) solve's step-size
       controller, on the adjoint state `lambda` (traced: a new value reuses the
-      compiled solve). The default gives the 60 s canopy benchmark's gradient within
-      ~1e-6 relative of the discrete adjoint's (README, gradients).
+      compiled solve; `atol` is in the loss's units per state unit). The defaults
+      give the 60 s canopy benchmark's gradient within 5e-7 relative of the discrete
+      adjoint's (README, gradients).
+    - `solver`: the backward solve's explicit Runge-Kutta method, first same as last
+      with an error estimate (default `diffrax.Dopri8()`; `diffrax.Tsit5()` needs
+      more steps for the same error on the canopy and is slower).
     - `max_steps`: bound on the backward solve's steps (accepted and rejected); `None`:
       the forward's `max_steps`. Reaching it, or a non-finite adjoint, raises an
       error at run time (`eqx.error_if`) instead of returning NaN.
@@ -84,10 +89,20 @@ class InterpolatedAdjoint(eqx.Module):
     rtol: Float[Array, ""]
     atol: Float[Array, ""]
     max_steps: int | None = eqx.field(static=True)
+    solver: diffrax.AbstractERK = eqx.field(static=True)
 
-    def __init__(self, rtol=1e-6, atol=1e-9, max_steps: int | None = None):
+    def __init__(self, rtol=1e-6, atol=1e-12, max_steps: int | None = None, solver=None):
         self.rtol = _positive_scalar(rtol, "rtol")
         self.atol = _positive_scalar(atol, "atol")
+        solver = diffrax.Dopri8() if solver is None else solver
+        tab = getattr(solver, "tableau", None)
+        if not (isinstance(tab, diffrax.ButcherTableau) and tab.fsal):
+            raise ValueError(
+                f"InterpolatedAdjoint: solver must be an explicit Runge-Kutta method "
+                f"with an embedded error estimate, first same as last (Tsit5, Dopri5, "
+                f"Dopri8), got {solver!r}"
+            )
+        self.solver = solver
         if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(
                 f"InterpolatedAdjoint: max_steps must be a positive int, got "
@@ -189,11 +204,12 @@ def _target(t, t0, ts, jump_ts, tw0):
     return jnp.max(jnp.stack(cands))
 
 
-def _rk_step(diff, static, window, n_acc, t, z, k0, h, n):
-    """One Tsit5 step of the reversed-time adjoint ODE from `(t, z)` to `t - h`:
+def _rk_step(solver, diff, static, window, n_acc, t, z, k0, h, n):
+    """One step of `solver` (explicit, first same as last) of the reversed-time adjoint
+    ODE from `(t, z)` to `t - h`:
     `(z_new, k_last, error)` (stages on the interpolant of the window)."""
-    A, b, c = _tableau(diffrax.Tsit5())
-    b_err = np.asarray(diffrax.Tsit5().tableau.b_error, float)
+    A, b, c = _tableau(solver)
+    b_err = np.asarray(solver.tableau.b_error, float)
     n_st = len(b)
 
     def stage(i, ks):
@@ -218,6 +234,7 @@ def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_s
     """Integrate the adjoint from `(t_end, z_end)` back to `t0`: the final carry."""
     n = nodes.y0.shape[0]
     rtol, atol = adj.rtol, adj.atol
+    expo = 1.0 / adj.solver.order(None)
 
     def rate(t, y, z):
         return _adjoint_rate(diff, static, t, y, z[:n])
@@ -229,12 +246,13 @@ def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_s
         lands = c.h >= c.t - t_tgt
         h = jnp.where(lands, c.t - t_tgt, c.h)
         z_new, k_last, err = _rk_step(
-            diff, static, window, nodes.n_acc, c.t, c.z, c.k0, h, n
+            adj.solver, diff, static, window, nodes.n_acc, c.t, c.z, c.k0, h, n
         )
         ratio = _error_ratio(err, c.z, z_new, n, rtol, atol)
         accept = ratio <= 1.0
-        # Integral controller (diffrax's PIDController defaults: order 5 -> 1/5).
-        factor = jnp.clip(0.9 * jnp.where(ratio > 0, ratio, 1e-10) ** -0.2, 0.2, 10.0)
+        # Integral controller (diffrax's PIDController defaults: exponent 1/order).
+        ratio_ = jnp.where(ratio > 0, ratio, 1e-10)
+        factor = jnp.clip(0.9 * ratio_**-expo, 0.2, 10.0)
         factor = jnp.where(accept, factor, jnp.minimum(factor, 0.9))
         h_next = jnp.where(accept & lands, jnp.maximum(c.h, h * factor), h * factor)
         t_new = jnp.where(lands, t_tgt, c.t - h)
