@@ -341,4 +341,8 @@ from .analysis._imex import DenseChord, imex_solver
 # isort: split
 from .analysis._imex import RosenbrockW
 
+# --- continuous adjoint on the stored forward (issue 11, interp helper) ---
+# isort: split
+from .analysis._interp_adjoint import InterpolatedAdjoint
+
 __version__ = "0.1.0"

@@ -61,3 +61,7 @@ from ._imex import imex_solver as imex_solver
 # --- linearly implicit W-method for stiff tethers (kitefast helper) ---
 # isort: split
 from ._imex import RosenbrockW as RosenbrockW
+
+# --- continuous adjoint on the stored forward (issue 11, interp helper) ---
+# isort: split
+from ._interp_adjoint import InterpolatedAdjoint as InterpolatedAdjoint
