@@ -51,7 +51,7 @@ __all__ = ["InterpolatedAdjoint", "interpolated_solve"]
 # The backward step is limited to this many forward steps, so that its stages read
 # the forward nodes from one window gathered once per step (a few rows of the
 # `max_steps`-long buffers) instead of searching the whole grid at every stage.
-_WINDOW = 16
+_WINDOW = 32
 
 
 def _positive_scalar(value, name):
@@ -96,7 +96,7 @@ class InterpolatedAdjoint(eqx.Module):
         self.atol = _positive_scalar(atol, "atol")
         solver = diffrax.Dopri8() if solver is None else solver
         tab = getattr(solver, "tableau", None)
-        if not (isinstance(tab, diffrax.ButcherTableau) and tab.fsal):
+        if not (isinstance(solver, diffrax.AbstractERK) and tab.fsal):
             raise ValueError(
                 f"InterpolatedAdjoint: solver must be an explicit Runge-Kutta method "
                 f"with an embedded error estimate, first same as last (Tsit5, Dopri5, "
@@ -233,7 +233,7 @@ def _error_ratio(err, z, z_new, n, rtol, atol):
 def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_steps):
     """Integrate the adjoint from `(t_end, z_end)` back to `t0`: the final carry."""
     n = nodes.y0.shape[0]
-    rtol, atol = adj.rtol, adj.atol
+    rtol, atol = (jnp.asarray(v, z_end.dtype) for v in (adj.rtol, adj.atol))
     expo = 1.0 / adj.solver.order(None)
 
     def rate(t, y, z):
@@ -292,10 +292,9 @@ def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_s
     return lax.while_loop(cond, body, init)
 
 
-def _terminal(args, diff, static, t_end, y_end, f_end, y_bar, t_bar, impacted):
+def _terminal(diff, static, t_end, y_end, f_end, y_bar, t_bar, impacted):
     """`(lambda(t*), direct parameter cotangent)` at the end of the run: the cotangents
     of `y_end` and `t_end` through the ground event's implicit function (module doc)."""
-    system, _ = args
 
     def height(d, t, y):
         return eqx.combine(d, static)[0].termination_height(t, y)
@@ -329,23 +328,8 @@ def _interp_fwd(
 
 
 @interpolated_solve.def_bwd
-def _interp_bwd(
-    res,
-    grad_obj,
-    perturbed,
-    vjp_arg,
-    t0,
-    t1,
-    ts,
-    solver,
-    rtol,
-    atol,
-    dt0,
-    ms,
-    stop,
-    jump,
-    adj,
-):
+def _interp_bwd(res, grad_obj, perturbed, vjp_arg, t0, t1, ts, solver, *rest):
+    *_, ms, stop, jump, adj = rest
     steps_t, steps_y, n_acc, t_end, y_end, impacted = res
     args, y0 = vjp_arg
     refs = (jnp.zeros(ts.shape + y0.shape, y0.dtype), t_end, y0)
@@ -357,10 +341,13 @@ def _interp_bwd(
     ys_bar = jnp.where(jnp.isfinite(ys_bar) & (ts <= t_end)[:, None], ys_bar, 0.0)
     diff, static = eqx.partition(args, perturbed[0])
     flat, unravel = ravel_pytree(diff)
-    f_end = _field(t_end, y_end, args)
-    lam_end, p_end = _terminal(
-        args, diff, static, t_end, y_end, f_end, y_end_bar, t_end_bar, impacted
-    )
+    if stop:  # a ground event: the end time depends on the parameters
+        f_end = _field(t_end, y_end, args)
+        lam_end, p_end = _terminal(
+            diff, static, t_end, y_end, f_end, y_end_bar, t_end_bar, impacted
+        )
+    else:
+        lam_end, p_end = y_end_bar, jax.tree_util.tree_map(jnp.zeros_like, diff)
     lam_end = lam_end + jnp.sum(jnp.where((ts == t_end)[:, None], ys_bar, 0.0), axis=0)
     nodes = _Nodes(t0, y0, steps_t, steps_y, n_acc, t_end, y_end)
     z_end = jnp.concatenate([lam_end, jnp.zeros_like(flat)])
