@@ -5,7 +5,8 @@ with a brake/turn schedule, Tsit5 rtol 1e-8, atol 1e-10, 601 saved points (as
 `experiments/bench_canopy.py`). In one process (later calls; compile separately):
 
 1. reverse-mode gradient (`jax.value_and_grad`) of a scalar trajectory loss in five
-   parameters (kitejax's discrete adjoint, `adjoint="discrete"`; diffrax's
+   parameters (kitejax's discrete adjoint, `adjoint="discrete"`; its continuous
+   adjoint, `adjoint="interpolated"`; diffrax's
    `RecursiveCheckpointAdjoint`: the default, a smaller `max_steps`, no ground event,
    more checkpoints), against the forward simulation,
    beside the same gradient in forward mode and central finite differences (time and
@@ -26,7 +27,9 @@ from _bench_common import load_line, timed
 
 _p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 _p.add_argument("--repeats", type=int, default=3)
-_p.add_argument("--quick", action="store_true", help="only the default and discrete")
+_p.add_argument(
+    "--quick", action="store_true", help="only the default, discrete and interpolated"
+)
 ARGS = _p.parse_args()
 
 import diffrax  # noqa: E402
@@ -101,6 +104,10 @@ def main():
     variants = {
         "default (max_steps 100000, ground event)": dict(),
         'adjoint="discrete" (kitejax discrete adjoint)': dict(adjoint="discrete"),
+        # The continuous adjoint (its own backward steps, Dopri8, rtol 1e-6).
+        'adjoint="interpolated" (kitejax continuous adjoint)': dict(
+            adjoint="interpolated"
+        ),
     }
     if not ARGS.quick:
         variants["max_steps 8192"] = dict(max_steps=8192)
@@ -135,6 +142,7 @@ def main():
         key = f"reverse_grad: {label}" if f"reverse_grad: {label}" in res else (
             f"gradient: {label}")  # fmt: skip
         res[key]["max_rel_diff_to_default"] = float(np.max(np.abs(g - ref) / np.abs(ref)))
+        res[key]["max_rel_diff_to_fd"] = float(np.max(np.abs(g - g_fd) / np.abs(g_fd)))
 
     # Forward-mode Jacobian of a record's residuals, 20 parameters.
     p20 = system.get_parameters(JAC_NAMES)

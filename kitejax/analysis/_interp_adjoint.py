@@ -212,11 +212,14 @@ def _rk_step(solver, diff, static, window, n_acc, t, z, k0, h, n):
     b_err = np.asarray(solver.tableau.b_error, float)
     n_st = len(b)
 
+    # The forward state at every stage time at once (one batch of small kernels per
+    # step instead of one per stage).
+    t_st = t - jnp.asarray(c) * h
+    y_st = jax.vmap(lambda t_i: _interp(window, n_acc, t_i))(t_st)
+
     def stage(i, ks):
-        z_i = z + h * (jnp.asarray(A)[i] @ ks)
-        t_i = t - jnp.asarray(c)[i] * h
-        y_i = _interp(window, n_acc, t_i)
-        return ks.at[i].set(_adjoint_rate(diff, static, t_i, y_i, z_i[:n]))
+        lam_i = z[:n] + h * (jnp.asarray(A)[i] @ ks[:, :n])
+        return ks.at[i].set(_adjoint_rate(diff, static, t_st[i], y_st[i], lam_i))
 
     ks = jnp.zeros((n_st,) + z.shape, z.dtype).at[0].set(k0)
     ks = lax.fori_loop(1, n_st, stage, ks)
