@@ -140,6 +140,7 @@ def _axial_loss(system, names, p, adjoint, t1):
     return jnp.sum(tr.ys[:, :3] ** 2) * 1e-4 + jnp.sum(tr.ys[:, 7:] ** 2)
 
 
+@pytest.mark.slow  # ~13 s, mostly compiling the canopy's VJP
 def test_canopy_axial_descent_against_fd():
     """Purely axial flow (hanging vertically, velocity along the axis): the nominal
     descent, where the flow angles are singular."""
