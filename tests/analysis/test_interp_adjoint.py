@@ -218,3 +218,20 @@ def test_backward_max_steps_is_an_error():
     with pytest.raises(Exception, match="max_steps reached"):
         jax.grad(_end_loss)(jnp.array(0.5), kj.InterpolatedAdjoint(max_steps=2),
                             jnp.array([1.0, 1.0]))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_linear_ode_with_jump_times():
+    """Backward steps that land on `jump_ts` (between and on save times) as well."""
+    p, y0 = jnp.array([0.3, 2.0, 0.7]), jnp.array([1.0, -0.5])
+    _, gp_ref, gy_ref = _affine_closed_form(np.asarray(p), np.asarray(y0))
+
+    def loss(q, y):
+        tr = kj.simulate(_Affine(damping=q[0], omega=q[1], force=q[2]), y, 0.0, 5.0,
+                         ts=jnp.asarray(TS), adjoint="interpolated", rtol=1e-10,
+                         atol=1e-10, jump_ts=jnp.array([1.25, 2.0, 3.3]))  # fmt: skip
+        return jnp.sum(tr.ys**2)
+
+    g_p, g_y = jax.jit(jax.grad(loss, argnums=(0, 1)))(p, y0)
+    np.testing.assert_allclose(np.asarray(g_p), gp_ref, rtol=2e-6)
+    np.testing.assert_allclose(np.asarray(g_y), gy_ref, rtol=2e-6)
