@@ -55,7 +55,9 @@ _WINDOW = 32
 
 
 def _positive_scalar(value, name):
-    arr = jnp.asarray(value, dtype=float)
+    arr = jnp.asarray(value)
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))  # float64 under x64
     if arr.shape != ():
         raise ValueError(f"InterpolatedAdjoint: {name} must be a scalar, got {value!r}")
     if not isinstance(arr, jax.core.Tracer):
@@ -96,7 +98,8 @@ class InterpolatedAdjoint(eqx.Module):
         self.atol = _positive_scalar(atol, "atol")
         solver = diffrax.Dopri8() if solver is None else solver
         tab = getattr(solver, "tableau", None)
-        if not (isinstance(solver, diffrax.AbstractERK) and tab.fsal):
+        erk = isinstance(solver, diffrax.AbstractERK)
+        if not (erk and tab.fsal and tab.b_error is not None):
             raise ValueError(
                 f"InterpolatedAdjoint: solver must be an explicit Runge-Kutta method "
                 f"with an embedded error estimate, first same as last (Tsit5, Dopri5, "
@@ -207,7 +210,8 @@ def _target(t, t0, ts, jump_ts, tw0):
 def _rk_step(solver, diff, static, window, n_acc, t, z, k0, h, n):
     """One step of `solver` (explicit, first same as last) of the reversed-time adjoint
     ODE from `(t, z)` to `t - h`:
-    `(z_new, k_last, error)` (stages on the interpolant of the window)."""
+    `(z_new, k_last, error, y_last)` (stages on the interpolant of the window;
+    `y_last` the forward state at the last stage, `t - h`)."""
     A, b, c = _tableau(solver)
     b_err = np.asarray(solver.tableau.b_error, float)
     n_st = len(b)
@@ -224,13 +228,21 @@ def _rk_step(solver, diff, static, window, n_acc, t, z, k0, h, n):
     ks = jnp.zeros((n_st,) + z.shape, z.dtype).at[0].set(k0)
     ks = lax.fori_loop(1, n_st, stage, ks)
     z_new = z + h * (jnp.asarray(b) @ ks)
-    return z_new, ks[-1], h * (jnp.asarray(b_err) @ ks)
+    return z_new, ks[-1], h * (jnp.asarray(b_err) @ ks), y_st[-1]
 
 
 def _error_ratio(err, z, z_new, n, rtol, atol):
     """RMS of the error of `lambda` over its tolerance (<= 1: accept)."""
     scale = atol + rtol * jnp.maximum(jnp.abs(z[:n]), jnp.abs(z_new[:n]))
     return jnp.sqrt(jnp.mean((err[:n] / scale) ** 2))
+
+
+def _next_step(ratio, accept, lands, h_prop, h, expo):
+    """Integral controller (diffrax's PIDController defaults, exponent 1/order); a
+    step cut short to land on a save or jump time keeps the proposal it was cut from."""
+    factor = jnp.clip(0.9 * jnp.where(ratio > 0, ratio, 1e-10) ** -expo, 0.2, 10.0)
+    factor = jnp.where(accept, factor, jnp.minimum(factor, 0.9))
+    return jnp.where(accept & lands, jnp.maximum(h_prop, h * factor), h * factor)
 
 
 def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_steps):
@@ -248,33 +260,22 @@ def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_s
         t_tgt = _target(c.t, nodes.t0, ts, jump_ts, window[0][_MARGIN])
         lands = c.h >= c.t - t_tgt
         h = jnp.where(lands, c.t - t_tgt, c.h)
-        z_new, k_last, err = _rk_step(
+        z_new, k_last, err, y_new = _rk_step(
             adj.solver, diff, static, window, nodes.n_acc, c.t, c.z, c.k0, h, n
         )
         ratio = _error_ratio(err, c.z, z_new, n, rtol, atol)
         accept = ratio <= 1.0
-        # Integral controller (diffrax's PIDController defaults: exponent 1/order).
-        ratio_ = jnp.where(ratio > 0, ratio, 1e-10)
-        factor = jnp.clip(0.9 * ratio_**-expo, 0.2, 10.0)
-        factor = jnp.where(accept, factor, jnp.minimum(factor, 0.9))
-        h_next = jnp.where(accept & lands, jnp.maximum(c.h, h * factor), h * factor)
+        h_next = _next_step(ratio, accept, lands, c.h, h, expo)
         t_new = jnp.where(lands, t_tgt, c.t - h)
-        # The loss's cotangent of the saves at the landing time: lambda jumps.
+        # The loss's cotangent of the saves at the landing time: lambda jumps, and
+        # the first stage of the next step (first same as last) with it (linear).
         jump = jnp.sum(jnp.where((ts == t_new)[:, None] & lands, ys_bar, 0.0), axis=0)
-        jumped = accept & jnp.any(jump != 0.0)
-        z_acc = z_new.at[:n].add(jump)
         k_acc = lax.cond(
-            jumped,
-            lambda: (
-                k_last
-                + rate(
-                    t_new,
-                    _interp(window, nodes.n_acc, t_new),
-                    jnp.pad(jump, (0, z_new.shape[0] - n)),
-                )
-            ),
+            accept & jnp.any(jump != 0.0),
+            lambda: k_last + rate(t_new, y_new, jump),
             lambda: k_last,
         )
+        z_acc = z_new.at[:n].add(jump)
         node = jnp.maximum(_interval(window, t_new), 1)
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         return _Carry(
@@ -287,7 +288,7 @@ def _backward(nodes, diff, static, ts, ys_bar, jump_ts, z_end, t_end, adj, max_s
         ok = jnp.all(jnp.isfinite(c.z)) & (c.steps < max_steps)
         return (c.t > nodes.t0) & ok
 
-    h0 = 2.0 * (t_end - nodes.t0) / jnp.maximum(nodes.n_acc, 1)
+    h0 = 2.0 * (t_end - nodes.t0) / jnp.maximum(nodes.n_acc, 1)  # 2x the forward's
     init = _Carry(
         t=t_end, z=z_end, k0=rate(t_end, nodes.y_end, z_end), h=h0,
         node=nodes.n_acc, steps=jnp.array(0), accepted=jnp.array(0),
