@@ -15,6 +15,11 @@ for one flight; batching is vmap's job). Each member reports its own `success`,
   batch (per-member steps, saves and status), the batch split over the devices with
   `jax.shard_map` (each device runs its own loop). Several times faster on CPU;
   forward-mode differentiable only.
+- `method="lockstep_w"` (issue 11, kitelock): the same lock-step design with the
+  linearly implicit W-method ROS34PW2 of `_lockstep_w.py` for stiff systems (tethered
+  bodies with threads): the matrix is the Jacobian of `vector_field_implicit` where
+  the system has an IMEX split (else of `vector_field`), re-formed for the whole
+  batch on a batch-global schedule.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..systems._base import AbstractSystem
 from ._lockstep import check_times, lockstep_dp5
+from ._lockstep_w import check_w_options, lockstep_w
 from ._simulate import Trajectory, simulate
 
 __all__ = ["batch_parameters", "simulate_ensemble"]
@@ -123,7 +129,10 @@ def simulate_ensemble(
       reverse-mode gradients) or `"lockstep"` (the batched Dormand-Prince 5(4) of
       `kitejax.analysis._lockstep`: much faster for large batches, differentiable in
       forward mode only, options `rtol`, `atol`, `dt0`, `max_steps`,
-      `stop_at_ground`, `jump_ts`).
+      `stop_at_ground`, `jump_ts`) or `"lockstep_w"` (the batched W-method
+      ROS34PW2 of `kitejax.analysis._lockstep_w` for stiff systems, forward mode
+      only; the same options and `refresh`, `max_ratio`: iterations between
+      Jacobians, step growth that re-forms `W`).
     - `simulate_kwargs`: further options of [`simulate`][] (`rtol`, `atol`,
       `max_steps`, `adjoint`, `solver`, ...).
 
@@ -137,9 +146,10 @@ def simulate_ensemble(
 
     devices = jax.local_devices()  # this process's own (one process: all of them)
     n_dev = len(devices) if shard else 1
-    if method == "lockstep" and n < _LOCKSTEP_SHARD_MIN * n_dev:
+    lockstep = method in _LOCKSTEP_DEFAULTS
+    if lockstep and n < _LOCKSTEP_SHARD_MIN * n_dev:
         n_dev = 1  # small batches: the per-iteration cost of the sharded loop wins
-    if method == "lockstep" and chunk_size is None:
+    if lockstep and chunk_size is None:
         chunk_size = _auto_chunk(n, n_dev)
     chunk = n if chunk_size is None else int(chunk_size)
     if chunk < 1:
@@ -147,7 +157,7 @@ def simulate_ensemble(
     # Pad (by repeating the last member) so that chunks and device shards divide the
     # batch evenly; the padding is cut off again before returning.
     unit = int(np.lcm(chunk, n_dev)) if chunk_size is not None else n_dev
-    if method == "lockstep" and chunk_size is not None:
+    if lockstep and chunk_size is not None:
         unit = chunk * n_dev  # each device runs whole chunks
     total = -(-n // unit) * unit
     sysb, y0b = _pad((systems_batched, y0s), total - n)
@@ -163,8 +173,8 @@ def simulate_ensemble(
     t0 = jnp.asarray(t0, dtype=float)
     t1 = jnp.asarray(t1, dtype=float)
     chunk = None if (chunk_size is None or chunk >= total) else chunk
-    if method == "lockstep":
-        opts = _lockstep_options(simulate_kwargs)
+    if lockstep:
+        opts = _lockstep_options(simulate_kwargs, method)
         ts = jnp.linspace(t0, t1, 201) if ts is None else ts
         check_times(t0, t1, ts, opts["jump_ts"])
         out = _run_lockstep(
@@ -173,7 +183,9 @@ def simulate_ensemble(
     elif method == "vmap":
         out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, simulate_kwargs)
     else:
-        raise ValueError(f"method must be 'vmap' or 'lockstep', got {method!r}")
+        raise ValueError(
+            f"method must be 'vmap' or 'lockstep' or 'lockstep_w', got {method!r}"
+        )
     return _unpad(out, n)
 
 
@@ -240,22 +252,34 @@ def _auto_chunk(n: int, n_dev: int) -> int | None:
     return None if count <= 1 else -(-per_dev // count)
 
 
-_LOCKSTEP_DEFAULTS = dict(
+_DP5_DEFAULTS = dict(
     rtol=1e-8, atol=1e-10, dt0=None, max_steps=100_000, stop_at_ground=True, jump_ts=None
 )
+# The lock-step methods, their options and defaults (kitelock: "lockstep_w").
+_LOCKSTEP_DEFAULTS = {
+    "lockstep": _DP5_DEFAULTS,
+    "lockstep_w": {**_DP5_DEFAULTS, "refresh": 20, "max_ratio": 1.0},
+}
+_LOCKSTEP_WHAT = {
+    "lockstep": "its own Dormand-Prince 5(4)",
+    "lockstep_w": "its own W-method ROS34PW2",
+}
 
 
-def _lockstep_options(kwargs) -> dict:
-    unknown = sorted(set(kwargs) - set(_LOCKSTEP_DEFAULTS))
+def _lockstep_options(kwargs, method="lockstep") -> dict:
+    defaults = _LOCKSTEP_DEFAULTS[method]
+    unknown = sorted(set(kwargs) - set(defaults))
     if unknown:
         raise ValueError(
-            f"method='lockstep' does not take {unknown} (its own Dormand-Prince 5(4), "
-            f"forward mode only); options: {sorted(_LOCKSTEP_DEFAULTS)}. Use "
+            f"method={method!r} does not take {unknown} ({_LOCKSTEP_WHAT[method]}, "
+            f"forward mode only); options: {sorted(defaults)}. Use "
             f"method='vmap' for other diffrax solvers or adjoints"
         )
-    opts = {**_LOCKSTEP_DEFAULTS, **kwargs}
+    opts = {**defaults, **kwargs, "method": method}
     if opts["jump_ts"] is not None:
         opts["jump_ts"] = jnp.asarray(opts["jump_ts"], dtype=float)
+    if method == "lockstep_w":
+        check_w_options(opts["refresh"], opts["max_ratio"])
     return opts
 
 
@@ -264,11 +288,16 @@ def _prepared(sysb):
     return eqx.filter_vmap(lambda s: s.prepare())(sysb)
 
 
-def _batched_functions(sysb, ctrl, controls_batched, stop_at_ground, t0, y0b):
+def _batched_functions(
+    sysb, ctrl, controls_batched, stop_at_ground, t0, y0b, jacobian=False
+):
     """The vmapped vector field and termination height of a (shard of a) batch, on
     states with the members last, `(n, B)`. Each member's parameter-only work
     (`AbstractSystem.prepare`: mass matrices, their factors) is done here, once per
-    solve and before the time loop, as [`simulate`][] does."""
+    solve and before the time loop, as [`simulate`][] does. `jacobian=True` also
+    returns the batched Jacobian and time derivative `(t, y) -> ((B, n, n), (n, B))`
+    of the stiff part (`vector_field_implicit` where the system has one, else
+    `vector_field`)."""
     sysb = _prepared(sysb)
     dyn, static = eqx.partition(sysb, eqx.is_array)
     if controls_batched:
@@ -289,9 +318,19 @@ def _batched_functions(sysb, ctrl, controls_batched, stop_at_ground, t0, y0b):
 
         return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=1)(dyn, dyn_c, t, y)
 
+    def jac(t, y):
+        def one(d, dc, t_, y_):
+            s, c = member(d, dc)
+            f = getattr(s, "vector_field_implicit", s.vector_field)
+            f_t = jax.jvp(lambda tt: f(tt, y_, c), (t_,), (jnp.ones_like(t_),))[1]
+            return jax.jacfwd(lambda x: f(t_, x, c))(y_), f_t
+
+        return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=(0, 1))(dyn, dyn_c, t, y)
+
+    extra = (jac,) if jacobian else ()
     first = eqx.combine(jax.tree_util.tree_map(lambda x: x[0], dyn), static)
     if not (stop_at_ground and first.termination_height(t0, y0b[0]) is not None):
-        return field, None
+        return (field, None, *extra)
 
     def height(t, y):
         def one(d, t_, y_):
@@ -299,19 +338,26 @@ def _batched_functions(sysb, ctrl, controls_batched, stop_at_ground, t0, y0b):
 
         return jax.vmap(one, in_axes=(0, 0, 1))(dyn, t, y)
 
-    return field, height
+    return (field, height, *extra)
 
 
 def _lockstep_shard(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, opts):
     """The lock-step solve of the members on one device, optionally in chunks."""
     jump_ts = opts["jump_ts"]
     solve_opts = {k: opts[k] for k in ("rtol", "atol", "dt0", "max_steps")}
+    w = opts["method"] == "lockstep_w"
+    if w:
+        solve_opts.update(refresh=opts["refresh"], max_ratio=opts["max_ratio"])
 
     def solve(s, y0, c):
-        field, height = _batched_functions(
-            s, c, controls_batched, opts["stop_at_ground"], t0, y0
+        fns = _batched_functions(
+            s, c, controls_batched, opts["stop_at_ground"], t0, y0, jacobian=w
         )
-        return lockstep_dp5(field, height, y0, t0, t1, ts, jump_ts=jump_ts, **solve_opts)
+        times = (y0, t0, t1, ts)
+        if w:
+            field, height, jac = fns
+            return lockstep_w(field, jac, height, *times, jump_ts=jump_ts, **solve_opts)
+        return lockstep_dp5(*fns, *times, jump_ts=jump_ts, **solve_opts)
 
     return _map_chunks(solve, sysb, y0b, ctrl, chunk, controls_batched)
 

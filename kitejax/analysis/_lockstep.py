@@ -119,8 +119,8 @@ def _interpolate(dense, s):
     return r1 + s * (r2 + (1 - s) * (r3 + s * (r4 + (1 - s) * r5)))
 
 
-def _initial_dt(field, t0, y0, f0, rtol, atol):
-    """Hairer's starting step (HNW I, II.4), per member."""
+def _initial_dt(field, t0, y0, f0, rtol, atol, order=5):
+    """Hairer's starting step (HNW I, II.4), per member, for a method of `order`."""
     sc = atol + rtol * jnp.abs(y0)
     d0, d1 = _rms(y0 / sc), _rms(f0 / sc)
     h0 = jnp.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / d1)
@@ -128,7 +128,7 @@ def _initial_dt(field, t0, y0, f0, rtol, atol):
     d2 = _rms((f1 - f0) / sc) / h0
     dmax = jnp.maximum(d1, d2)
     h1 = jnp.where(
-        dmax <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / dmax) ** (1.0 / 5.0)
+        dmax <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / dmax) ** (1.0 / order)
     )
     return jnp.minimum(100.0 * h0, h1)
 
@@ -159,11 +159,12 @@ def _locate_root(g, g0, g1):
     return jnp.where(jnp.abs(ga) < jnp.abs(gb), a, b)
 
 
-def _event_state(height, t, dt, dense, h0, h1):
-    """Impact time and state inside a step, with implicit-function tangents."""
+def _event_state(height, t, dt, dense, h0, h1, interpolate=_interpolate):
+    """Impact time and state inside a step, with implicit-function tangents
+    (`interpolate(dense, s)`: the method's dense output)."""
 
     def g(s_):
-        return height(t + s_ * dt, _interpolate(dense, s_))
+        return height(t + s_ * dt, interpolate(dense, s_))
 
     sg = jax.lax.stop_gradient
     s = sg(_locate_root(lambda s_: sg(g(s_)), sg(h0), sg(h1)))
@@ -171,7 +172,7 @@ def _event_state(height, t, dt, dense, h0, h1):
     gdot = sg(jnp.where(gdot == 0, 1.0, gdot))
     # Value s; tangent -(dg/dtheta)/(dg/ds): one Newton step from the frozen root.
     s = s - (gval - sg(gval)) / gdot
-    return t + s * dt, _interpolate(dense, s)
+    return t + s * dt, interpolate(dense, s)
 
 
 class _Carry(eqx.Module):
@@ -187,8 +188,9 @@ class _Carry(eqx.Module):
     ys: jax.Array
 
 
-def _save(c, ts_ext, t_old, dt, dense, t_lim):
-    """Write the save times in (t_old, t_lim] from the step's dense output.
+def _save(c, ts_ext, t_old, dt, dense, t_lim, interpolate=_interpolate):
+    """Write the save times in (t_old, t_lim] from the step's dense output
+    (`interpolate(dense, s)`; `c` any carry with the save index `k` and `ys`).
 
     One windowed scatter per step: the `_WINDOW` save times from `c.k` on are all
     written (those not yet due get values that later steps overwrite, rows at and
@@ -198,7 +200,7 @@ def _save(c, ts_ext, t_old, dt, dense, t_lim):
     idx = c.k[:, None] + jnp.arange(_WINDOW)[None, :]
     t_w = ts_ext[idx]  # (B, W)
     s = jnp.clip((t_w - t_old[:, None]) / dt[:, None], 0.0, 1.0)
-    vals = jax.vmap(_interpolate, in_axes=(None, 1))(dense, s)  # (W, n, B)
+    vals = jax.vmap(interpolate, in_axes=(None, 1))(dense, s)  # (W, n, B)
     vals = jnp.transpose(vals, (2, 0, 1))  # (B, W, n)
     ys = jax.vmap(
         lambda y, k, v: jax.lax.dynamic_update_slice(y, v, (k, jnp.zeros_like(k)))
@@ -207,70 +209,98 @@ def _save(c, ts_ext, t_old, dt, dense, t_lim):
     return c.k + due.astype(c.k.dtype), ys
 
 
+def _step_end(c, t1, ts_ext, jumps_ext):
+    """This iteration's step of every member: `(dt, end, hit, at_jump, target)`.
+
+    Steps land on t1 and on the jumps, and pass at most `_WINDOW` save times (saved
+    from the dense output). A step onto a jump ends just before it (the controls may
+    step there); the next one starts just after it, with a fresh derivative.
+    """
+    t_jump = jumps_ext[c.j]
+    target = jnp.minimum(jnp.minimum(t_jump, t1), ts_ext[c.k + _WINDOW - 1])
+    hit = c.t + 1.01 * c.dt >= target
+    at_jump = hit & (t_jump <= target)
+    end = jnp.where(at_jump, jnp.nextafter(target, -jnp.inf), target)
+    return jnp.where(hit, end - c.t, c.dt), end, hit, at_jump, target
+
+
+def _control(y0, y1, f1, err, dt, active, rtol, atol, order):
+    """Acceptance and next step: `(accept, dt_next)`. RMS error norm, integral
+    controller `dt *= clip(0.9 err^(-1/order), 0.2, 10)`, no growth after a
+    rejection; a non-finite error or derivative rejects."""
+    scale = atol + rtol * jnp.maximum(jnp.abs(y0), jnp.abs(y1))
+    en = _rms(err / scale)
+    finite = jnp.isfinite(en) & jnp.all(jnp.isfinite(f1), axis=0)
+    en = jnp.where(finite, en, jnp.inf)
+    accept = active & (en <= 1.0)
+    factor = jnp.where(en == 0, _FAC_MAX, _SAFETY * en ** (-1.0 / order))
+    factor = jnp.clip(factor, _FAC_MIN, _FAC_MAX)
+    factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
+    return accept, jax.lax.stop_gradient(dt * factor)
+
+
+def _advance(c, field, height, t1, ts_ext, step, sol, accept, dt_next,
+             interpolate=_interpolate):  # fmt: skip
+    """The end of an iteration shared by the lock-step methods: ground impact on the
+    dense output, saves, jumps, status. `step` is `_step_end`'s tuple, `sol` the
+    step's `(y1, f1, dense)`; returns the carry's per-member fields."""
+    dt, end, hit, at_jump, target = step
+    y1, f1, dense = sol
+    active = c.status == _RUNNING
+    t_new = jnp.where(hit, end, c.t + dt)
+    event = jnp.zeros_like(accept)
+    t_acc, y_acc = t_new, y1
+    if height is not None:
+        h1 = height(t_new, y1)
+        event = accept & (h1 <= 0)
+        t_acc, y_acc = jax.lax.cond(
+            jnp.any(event),
+            lambda: _event_state(
+                height, c.t, dt, dense, height(c.t, c.y), h1, interpolate
+            ),
+            lambda: (t_new, y1),
+        )
+        t_acc = jnp.where(event, t_acc, t_new)
+        y_acc = jnp.where(event[None, :], y_acc, y1)
+
+    t_lim = jnp.where(accept, t_acc, -jnp.inf)
+    k, ys = _save(c, ts_ext, c.t, dt, dense, t_lim, interpolate)
+    finished = accept & hit & (target >= t1) & ~event
+    jumped = accept & at_jump & ~event
+    t_acc = jnp.where(jumped, jnp.nextafter(target, jnp.inf), t_acc)
+    f_acc = jax.lax.cond(
+        jnp.any(jumped),
+        lambda: jnp.where(jumped[None, :], field(t_acc, y_acc), f1),
+        lambda: f1,
+    )
+    tiny = dt <= 1e-14 * jnp.maximum(jnp.abs(c.t), jnp.abs(t1))
+    failed = active & ~accept & tiny
+    status = jnp.where(finished, _DONE, c.status)
+    status = jnp.where(event, _EVENT, status)
+    status = jnp.where(failed, _NONFINITE, status)
+    return dict(
+        t=jnp.where(accept, t_acc, c.t),
+        y=jnp.where(accept[None, :], y_acc, c.y),
+        f=jnp.where(accept[None, :], f_acc, c.f),
+        dt=jnp.where(active, dt_next, c.dt),
+        k=k,
+        j=c.j + jumped.astype(c.j.dtype),
+        status=status,
+        nsteps=c.nsteps + active.astype(c.nsteps.dtype),
+        ys=ys,
+    )
+
+
 def _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol):
     def body(c: _Carry) -> _Carry:
         active = c.status == _RUNNING
-        # Steps land on t1 and on the jumps, and pass at most _WINDOW save times
-        # (saved from the dense output).
-        t_jump = jumps_ext[c.j]
-        target = jnp.minimum(jnp.minimum(t_jump, t1), ts_ext[c.k + _WINDOW - 1])
-        hit = c.t + 1.01 * c.dt >= target
-        # A step onto a jump ends just before it (the controls may step there); the
-        # next one starts just after it, with a fresh derivative.
-        at_jump = hit & (t_jump <= target)
-        end = jnp.where(at_jump, jnp.nextafter(target, -jnp.inf), target)
-        dt = jnp.where(hit, end - c.t, c.dt)
+        dt, end, hit, at_jump, target = _step_end(c, t1, ts_ext, jumps_ext)
         y1, f1, err, dense = _dp5_step(field, c.t, c.y, c.f, dt)
-        scale = atol + rtol * jnp.maximum(jnp.abs(c.y), jnp.abs(y1))
-        en = _rms(err / scale)
-        finite = jnp.isfinite(en) & jnp.all(jnp.isfinite(f1), axis=0)
-        en = jnp.where(finite, en, jnp.inf)
-        accept = active & (en <= 1.0)
-        factor = jnp.where(en == 0, _FAC_MAX, _SAFETY * en ** (-1.0 / 5.0))
-        factor = jnp.clip(factor, _FAC_MIN, _FAC_MAX)
-        factor = jnp.where(accept, factor, jnp.minimum(factor, 1.0))
-        dt_next = jax.lax.stop_gradient(dt * factor)
-        t_new = jnp.where(hit, end, c.t + dt)
+        accept, dt_next = _control(c.y, y1, f1, err, dt, active, rtol, atol, 5)
 
-        event = jnp.zeros_like(accept)
-        t_acc, y_acc = t_new, y1
-        if height is not None:
-            h1 = height(t_new, y1)
-            event = accept & (h1 <= 0)
-            t_acc, y_acc = jax.lax.cond(
-                jnp.any(event),
-                lambda: _event_state(height, c.t, dt, dense, height(c.t, c.y), h1),
-                lambda: (t_new, y1),
-            )
-            t_acc = jnp.where(event, t_acc, t_new)
-            y_acc = jnp.where(event[None, :], y_acc, y1)
-
-        k, ys = _save(c, ts_ext, c.t, dt, dense, jnp.where(accept, t_acc, -jnp.inf))
-        finished = accept & hit & (target >= t1) & ~event
-        jumped = accept & at_jump & ~event
-        t_acc = jnp.where(jumped, jnp.nextafter(target, jnp.inf), t_acc)
-        f_acc = jax.lax.cond(
-            jnp.any(jumped),
-            lambda: jnp.where(jumped[None, :], field(t_acc, y_acc), f1),
-            lambda: f1,
-        )
-        tiny = dt <= 1e-14 * jnp.maximum(jnp.abs(c.t), jnp.abs(t1))
-        failed = active & ~accept & tiny
-        status = jnp.where(finished, _DONE, c.status)
-        status = jnp.where(event, _EVENT, status)
-        status = jnp.where(failed, _NONFINITE, status)
-        return _Carry(
-            i=c.i + 1,
-            t=jnp.where(accept, t_acc, c.t),
-            y=jnp.where(accept[None, :], y_acc, c.y),
-            f=jnp.where(accept[None, :], f_acc, c.f),
-            dt=jnp.where(active, dt_next, c.dt),
-            k=k,
-            j=c.j + jumped.astype(c.j.dtype),
-            status=status,
-            nsteps=c.nsteps + active.astype(c.nsteps.dtype),
-            ys=ys,
-        )
+        upd = _advance(c, field, height, t1, ts_ext, (dt, end, hit, at_jump, target),
+                       (y1, f1, dense), accept, dt_next)  # fmt: skip
+        return _Carry(i=c.i + 1, **upd)
 
     return body
 
@@ -312,6 +342,15 @@ def lockstep_dp5(
 
     **Returns:** a [`Trajectory`][] with a leading member axis on every field.
     """
+    carry, ts_ext, jumps_ext = _start(field, y0, t0, t1, ts, jump_ts, rtol, atol, dt0)
+    body = _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol)
+    c = jax.lax.while_loop(_running(max_steps), body, _Carry(**carry))
+    return _trajectory(c, ts, t1)
+
+
+def _start(field, y0, t0, t1, ts, jump_ts, rtol, atol, dt0, order=5):
+    """The shared start of a lock-step solve: the carry's fields (a dict), the save
+    times and the jumps padded with inf."""
     B, n = y0.shape
     T = ts.shape[0]
     dtype = y0.dtype
@@ -326,14 +365,14 @@ def lockstep_dp5(
     f0 = field(t, y0_t)
     ok0 = jnp.all(jnp.isfinite(f0), axis=0) & jnp.all(jnp.isfinite(y0_t), axis=0)
     if dt0 is None:
-        dt = _initial_dt(field, t, y0_t, f0, rtol, atol)
+        dt = _initial_dt(field, t, y0_t, f0, rtol, atol, order)
     else:
         dt = jnp.full((B,), dt0, dtype)
     dt = jax.lax.stop_gradient(jnp.where(ok0 & jnp.isfinite(dt), dt, 1.0))
     at_start = ts <= t0
     ys = jnp.broadcast_to(y0[:, None, :], (B, T + _WINDOW, n))
     k0 = jnp.sum(at_start).astype(jnp.int32)
-    carry = _Carry(
+    carry = dict(
         i=jnp.asarray(0, jnp.int32),
         t=t,
         y=y0_t,
@@ -345,12 +384,20 @@ def lockstep_dp5(
         nsteps=jnp.zeros((B,), jnp.int32),
         ys=ys,
     )
-    body = _make_body(field, height, t1, ts_ext, jumps_ext, rtol, atol)
+    return carry, ts_ext, jumps_ext
 
+
+def _running(max_steps):
     def cond(c):
         return (c.i < max_steps) & jnp.any(c.status == _RUNNING)
 
-    c = jax.lax.while_loop(cond, body, carry)
+    return cond
+
+
+def _trajectory(c, ts, t1) -> Trajectory:
+    """The [`Trajectory`][] of a finished lock-step loop's carry."""
+    T = ts.shape[0]
+    inf = jnp.asarray(jnp.inf, c.y.dtype)
     status = jnp.where(c.status == _RUNNING, _MAX_STEPS, c.status)
     done = status == _DONE
     # Save times equal to t1 beyond the first (duplicates) get the final state too.

@@ -163,13 +163,15 @@ def test_jumps_of_the_controls_and_chunks():
         )
 
 
-@pytest.mark.slow
-def test_forward_mode_derivatives_against_finite_differences():
+def forward_mode_check(method, solve_tols, rtol, atol):
+    """jacfwd of a drag-fall ensemble's outputs (one member lands) against central
+    finite differences; returns the outputs' function (also used for the W-method,
+    test_lockstep_w.py)."""
     y0s = jnp.array([[2000.0, -5.0], [60.0, 0.0]])  # member 1 lands within 20 s
 
     def outputs(ks):
         sysb = batch_parameters(BASE, ["k"], ks[:, None])
-        tr = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, method="lockstep", **TIGHT)
+        tr = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, method=method, **solve_tols)
         return jnp.stack([tr.ys[0, -1, 0], tr.ys[0, 20, 1], tr.t_end[1]])
 
     ks = jnp.array([0.03, 0.02])
@@ -179,9 +181,15 @@ def test_forward_mode_derivatives_against_finite_differences():
         e = jnp.zeros(2).at[i].set(eps)
         fd = (outputs(ks + e) - outputs(ks - e)) / (2 * eps)
         np.testing.assert_allclose(
-            np.asarray(jac[:, i]), np.asarray(fd), rtol=2e-5, atol=1e-6
+            np.asarray(jac[:, i]), np.asarray(fd), rtol=rtol, atol=atol
         )
     assert abs(float(jac[2, 1])) > 0.1  # d t_impact / dk is not zero
+    return outputs, ks
+
+
+@pytest.mark.slow
+def test_forward_mode_derivatives_against_finite_differences():
+    outputs, ks = forward_mode_check("lockstep", TIGHT, rtol=2e-5, atol=1e-6)
     # Reverse mode is not available (lax.while_loop): JAX says so.
     with pytest.raises(ValueError, match="Reverse-mode differentiation"):
         jax.grad(lambda ks: outputs(ks)[0])(ks)

@@ -1,0 +1,271 @@
+"""A lock-step batched linearly implicit W-method (ROS34PW2) for stiff ensembles.
+
+The batched counterpart of [`RosenbrockW`][] (`_imex.py`, same coefficients: Rang &
+Angermann's ROS34PW2, order 3 for any matrix in place of the Jacobian, embedded order
+2, stiffly accurate) in the lock-step design of `_lockstep.py`: every member takes one
+step per iteration of one `jax.lax.while_loop` over the whole batch, with its own
+time, step size, error control, save index and status, on flat `(n, members)` arrays.
+For a system with an IMEX split (`TetheredBodies`) the matrix is the Jacobian of the
+stiff part only (`vector_field_implicit`: the threads' tensions and the kinematics
+they act through); the stages evaluate the whole vector field.
+
+The matrix `W = I - gamma h_W J` is kept as its explicit inverse per member, so a stage
+solve is one batched matrix-vector product (on XLA's CPU backend 2 us per member for 80
+states, against 13 us for a pair of batched triangular solves); the inverse comes from
+a recursive 2 x 2 partitioning (batched matrix products, 6-15x faster there than
+`jnp.linalg.inv`). `J` (batched `jacfwd`), the time derivative `f_t` of the same part
+and `W^-1` are formed for the WHOLE batch at the start of a block of iterations, in
+which they are loop constants: an outer `lax.while_loop` over blocks, an inner one
+over iterations. (A `lax.cond` around the refresh inside one loop copied the
+matrices at every iteration, measured +8 us per member and matrix for 80 states;
+under `vmap` it would become a select, every member paying the refresh every step.)
+A block ends after `refresh` iterations, or as soon as a running member's next step
+has moved by more than a factor `1 + max_ratio` from the `h_W` its `W` was formed
+with (batch-global predicates). Within a block a member integrates with the matrix
+`J h_W / h`: still a W-method of order 3, but on stiff problems a stale `h_W` costs
+accuracy and steps (measured on the stiff relaxation test), hence the trigger. With
+`max_ratio=inf` blocks are exactly `refresh` iterations long and a member's steps do
+not depend on the others (results equal to an unbatched run to rounding); with the
+trigger, members share the refresh times (results agree to the tolerance).
+
+Details as in `_lockstep.py` (shared helpers): steps land on `t1` and on both sides of
+each of `jump_ts`; saves and ground impact from the dense output, here the cubic
+Hermite interpolant through both ends of the step (local error O(h^4), the order of
+the method); error norm RMS of `err / (atol + rtol max(|y0|, |y1|))`, integral
+controller with exponent 1/3; Hairer's initial step; failure isolation per member
+(non-finite state, step-size underflow, `max_steps`). Forward-mode differentiable
+(`jax.jvp`, `jax.jacfwd`): the step sizes, `J` and `W^-1` are held constant
+(`stop_gradient`), so tangents are those of the same W-method applied to the
+variational equation (convergent at order 3). Reverse mode is not available
+(`lax.while_loop`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._imex import _W_AT, _W_C, _W_CT, _W_E, _W_G, _W_GAMMA, _W_M
+from ._lockstep import (
+    _RUNNING,
+    _advance,
+    _Carry,
+    _control,
+    _running,
+    _start,
+    _step_end,
+    _trajectory,
+)
+from ._simulate import Trajectory
+
+__all__ = ["lockstep_w"]
+
+# gamma_i = sum_j g_ij: the weights of the time derivative in the stages
+# (Hairer & Wanner IV.7.25, non-autonomous form).
+_W_GI = _W_G.sum(axis=1)
+
+
+def _hermite(dense, s):
+    """The cubic Hermite interpolant at fraction `s` (per member) of the step."""
+    y0, y1, k0, k1 = dense
+    s = s[None, :]
+    s2, r = s * s, 1.0 - s
+    return (
+        (1.0 + 2.0 * s) * r * r * y0
+        + s * r * r * k0
+        + s2 * (3.0 - 2.0 * s) * y1
+        - s2 * r * k1
+    )
+
+
+def _solve(Winv, r):
+    """`W^-1 r` for every member: `(B, n, n)`, `(n, B)` -> `(n, B)`."""
+    return jnp.einsum("bij,jb->ib", Winv, r)
+
+
+def _block_inverse(A):
+    """Inverses of a batch of matrices `(B, m, m)` by recursive 2 x 2 partitioning
+    (Schur complements; batched matrix products, pivoting only inside the blocks of
+    at most 12 rows at the bottom). On XLA's CPU backend 6-15x faster than
+    `jnp.linalg.inv` for 80 x 80 (whose batched triangular solves dominate). It
+    needs the leading blocks invertible, true for `W = I - gamma h J` of the
+    tethered systems; an inexact inverse only changes the matrix of the W-method
+    (any matrix keeps its order)."""
+    m = A.shape[-1]
+    if m <= 12:
+        return jnp.linalg.inv(A)
+    k = m // 2
+    a, b, c, d = A[:, :k, :k], A[:, :k, k:], A[:, k:, :k], A[:, k:, k:]
+    ai = _block_inverse(a)
+    ai_b = ai @ b
+    si = _block_inverse(d - c @ ai_b)
+    c_ai = c @ ai
+    si_c_ai = si @ c_ai
+    top = jnp.concatenate([ai + ai_b @ si_c_ai, -ai_b @ si], axis=2)
+    return jnp.concatenate([top, jnp.concatenate([-si_c_ai, si], axis=2)], axis=1)
+
+
+def _inverse_W(J, h):
+    """`(I - gamma h J)^-1` for every member, held constant (`stop_gradient`); where
+    the partitioned inverse is not finite for a member with a finite `J`, the
+    pivoted `jnp.linalg.inv` of the whole batch instead (a batch-global branch)."""
+    n = J.shape[-1]
+    W = jnp.eye(n, dtype=J.dtype)[None] - _W_GAMMA * h[:, None, None] * J
+    Winv = _block_inverse(W)
+    finite = lambda x: jnp.all(jnp.isfinite(x), axis=(1, 2))  # noqa: E731
+    bad = jnp.any(finite(W) & ~finite(Winv))
+    Winv = jax.lax.cond(bad, lambda: jnp.linalg.inv(W), lambda: Winv)
+    return jax.lax.stop_gradient(Winv)
+
+
+def _w_step(field, t, y, f0, dt, Winv, f_t):
+    """One ROS34PW2 step of every member (transformed form, Hairer & Wanner IV.7.25,
+    with the frozen time derivative `f_t` of the stiff part): `(y1, f1, error,
+    Hermite data)`."""
+    h = dt[None, :]
+    h2_ft = h * h * f_t
+    us = []
+    for i in range(4):
+        f = f0
+        if i > 0:
+            yi = y + sum(float(_W_AT[i, j]) * us[j] for j in range(i))
+            f = field(t + float(_W_C[i]) * dt, yi)
+        rhs = h * f + sum(float(_W_CT[i, j]) * us[j] for j in range(i))
+        rhs = rhs + float(_W_GI[i]) * h2_ft
+        us.append(_W_GAMMA * _solve(Winv, rhs))
+    y1 = y + sum(float(_W_M[j]) * us[j] for j in range(4))
+    err = sum(float(_W_E[j]) * us[j] for j in range(4))
+    f1 = field(t + dt, y1)
+    return y1, f1, err, (y, y1, h * f0, h * f1)
+
+
+def _make_step(field, height, t1, ts_ext, jumps_ext, opts):
+    """One iteration (one step of every running member) with a given `W^-1`."""
+    rtol, atol = opts["rtol"], opts["atol"]
+
+    def step_all(c: _Carry, Winv, f_t) -> _Carry:
+        active = c.status == _RUNNING
+        step = _step_end(c, t1, ts_ext, jumps_ext)
+        dt = step[0]
+        y1, f1, err, dense = _w_step(field, c.t, c.y, c.f, dt, Winv, f_t)
+        if opts["adaptive"]:
+            accept, dt_next = _control(c.y, y1, f1, err, dt, active, rtol, atol, 3)
+        else:  # fixed steps (convergence tests): every finite step accepted
+            accept = active & jnp.all(jnp.isfinite(y1) & jnp.isfinite(f1), axis=0)
+            dt_next = c.dt
+        upd = _advance(c, field, height, t1, ts_ext, step, (y1, f1, dense), accept,
+                       dt_next, _hermite)  # fmt: skip
+        return _Carry(i=c.i + 1, **upd)
+
+    return step_all
+
+
+def _make_block(field, jac, height, t1, ts_ext, jumps_ext, opts, max_steps):
+    """One block of iterations with a fixed `J` and `W^-1`: both formed for the whole
+    batch at the start (with each member's next step `h_W`), then up to `refresh`
+    iterations, fewer when a running member's next step exceeds `(1 + max_ratio)
+    h_W`. Matrices fixed inside a loop are loop constants: a `lax.cond` around
+    their refresh would copy them at every iteration (measured: +8 us per member
+    and matrix for 80 states)."""
+    step_all = _make_step(field, height, t1, ts_ext, jumps_ext, opts)
+    running = _running(max_steps)
+    grow = 1.0 + opts["max_ratio"]
+
+    def block(carry):
+        c, n_jac = carry
+        h_W = jax.lax.stop_gradient(c.dt)
+        J, f_t = jax.lax.stop_gradient(jac(c.t, c.y))
+        Winv = _inverse_W(J, h_W)
+
+        def cond(s):
+            c_, n, grew = s
+            return (n < opts["refresh"]) & ~grew & running(c_)
+
+        def body(s):
+            c_, n, _ = s
+            c_ = step_all(c_, Winv, f_t)
+            moved = (c_.dt > grow * h_W) | (grow * c_.dt < h_W)
+            grew = jnp.any((c_.status == _RUNNING) & moved)
+            return c_, n + 1, grew
+
+        init = (c, jnp.asarray(0, jnp.int32), jnp.asarray(False))
+        c, _, _ = jax.lax.while_loop(cond, body, init)
+        return c, n_jac + 1
+
+    return block
+
+
+def check_w_options(refresh, max_ratio) -> None:
+    """Refuse bad W-method options with a clear error."""
+    if isinstance(refresh, bool) or not isinstance(refresh, (int, np.integer)):
+        raise ValueError(f"refresh must be an integer >= 1, got {refresh!r}")
+    if refresh < 1:
+        raise ValueError(f"refresh must be an integer >= 1, got {refresh!r}")
+    try:
+        ratio = float(max_ratio)
+    except (TypeError, ValueError):
+        raise ValueError(f"max_ratio must be a number > 0, got {max_ratio!r}") from None
+    if not ratio > 0:
+        raise ValueError(f"max_ratio must be a number > 0 (inf: never), got {ratio!r}")
+
+
+def lockstep_w(
+    field,
+    jac,
+    height,
+    y0,
+    t0,
+    t1,
+    ts,
+    *,
+    rtol,
+    atol,
+    dt0,
+    max_steps,
+    jump_ts=None,
+    refresh: int = 20,
+    max_ratio: float = 1.0,
+    adaptive: bool = True,
+    return_counts: bool = False,
+) -> Trajectory:
+    """Integrate a stiff batch `y' = field(t, y)` in lock-step with ROS34PW2 (see the
+    module docstring).
+
+    **Arguments:**
+
+    - `field`: batched vector field with the members last, `(t (B,), y (n, B)) ->
+      (n, B)`.
+    - `jac`: the batched matrix of the W-method and time derivative, `(t (B,), y (n,
+      B)) -> (J (B, n, n), f_t (n, B))` (of the stiff part, or of `field`; any
+      matrix keeps order 3; `f_t` restores it in the stiff regime of a
+      non-autonomous problem, where without it the order drops to 2).
+    - `height`: batched termination height `(t, y) -> (B,)`, or `None`.
+    - `y0` `(B, n)`, `t0`, `t1`, `ts`, `rtol`, `atol`, `dt0`, `max_steps`, `jump_ts`:
+      as for `lockstep_dp5`.
+    - `refresh`: loop iterations between Jacobians (static, default 20).
+    - `max_ratio`: `W^-1` is re-formed when a running member's step exceeds
+      `(1 + max_ratio) h_W` (default 1.0; `inf`: only every `refresh` iterations,
+      which makes every member's result independent of the others').
+    - `adaptive`: `False` for fixed steps `dt0` (every step accepted; tests).
+    - `return_counts`: also return `dict(iterations, n_jac)` (loop iterations, and
+      Jacobians with inverses of `W`, each for the whole batch).
+
+    **Returns:** a [`Trajectory`][] with a leading member axis on every field (and
+    the counts).
+    """
+    check_w_options(refresh, max_ratio)
+    if not adaptive and dt0 is None:
+        raise ValueError("adaptive=False needs a fixed step dt0")
+    carry, ts_ext, jumps_ext = _start(
+        field, y0, t0, t1, ts, jump_ts, rtol, atol, dt0, order=3
+    )
+    carry = (_Carry(**carry), jnp.asarray(0, jnp.int32))
+    opts = dict(rtol=rtol, atol=atol, refresh=int(refresh),
+                max_ratio=float(max_ratio), adaptive=bool(adaptive))  # fmt: skip
+    block = _make_block(field, jac, height, t1, ts_ext, jumps_ext, opts, max_steps)
+    running = _running(max_steps)
+    c, n_jac = jax.lax.while_loop(lambda x: running(x[0]), block, carry)
+    if return_counts:
+        return _trajectory(c, ts, t1), dict(iterations=c.i, n_jac=n_jac)
+    return _trajectory(c, ts, t1)
