@@ -1,7 +1,10 @@
 """Cost of the lumped-mass thread per simulated second against N and EA for an explicit
 (Tsit5), an implicit (Kvaerno5) and an IMEX (KenCarp4, thread tensions implicit)
 solver, with the error of each against a tight reference; the real-time factor of the
-seed-000 wind-kite system with a 10-segment thread; a 1000-member wind-kite ensemble.
+seed-000 wind-kite system with a 10-segment thread; wind-kite ensembles of 64-1000
+members: vmapped IMEX KenCarp4 and lock-step DP5 (baselines) against the lock-step
+batched W-method (`simulate_ensemble(method="lockstep_w")`), with the error of a few
+members against single Tsit5 runs at rtol 1e-10.
 
 Scaling case: a 5 kg body (plain drag) hanging on a 20 m thread 37 deg off the
 vertical below an anchor 100 m up, in a 6 m/s wind, c_d = 0.01 sqrt(EA) N s, 1 s
@@ -11,6 +14,7 @@ diffrax's default `VeryChord` rejected most steps of these cases). Timings are o
 second call; wall and CPU (`time.process_time`) time; compile time separately.
 
     PYTHONPATH=. python experiments/bench_tether_scaling.py [--quick] [--members M]
+        [--ensemble-methods lockstep] [--ensemble-rtols 1e-5 1e-6]
 
 Writes table_*.md, results_*.json and scaling.png under
 experiments/out/bench_tether_scaling/.
@@ -117,12 +121,17 @@ def scaling(Ns, EAs, t1, skip):
     return rows
 
 
-def wind_kite(t1, rtols):
+def _kite_case():
+    """The wind kite of `data/systems/wind_kite.toml` with the 10-segment thread."""
     src = ROOT / "data/systems/wind_kite.toml"
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / "wind_kite_thread.toml"
     path.write_text(src.read_text().replace('model = "rigid"', 'model = "thread"', 1))
-    case_ = kj.load_tethered_case(path)
+    return kj.load_tethered_case(path)
+
+
+def wind_kite(t1, rtols):
+    case_ = _kite_case()
     S, y0, c = case_.system, case_.y0, case_.controls
     ts = jnp.linspace(0.0, t1, 21)
     ref, _ = run_one(S, y0, diffrax.Tsit5(), t1, 1e-10, ts, c, max_steps=2_000_000)
@@ -148,25 +157,69 @@ def wind_kite(t1, rtols):
     return case_, rows
 
 
-def ensemble(case_, members, t1, rtol, only=()):
-    """`members` wind kites with EA and the wind speed spread +-20 %."""
-    S, y0, c = case_.system, case_.y0, case_.controls
+ENSEMBLE_METHODS = (
+    # baselines
+    ("vmap, IMEX KenCarp4", dict(solver=kj.imex_solver(4))),
+    ("vmap, W-method RosenbrockW", dict(solver=kj.RosenbrockW())),
+    ("lockstep DP5 (explicit)", dict(method="lockstep")),
+    # issue 11, kitelock: the lock-step batched W-method
+    ("lockstep W ROS34PW2", dict(method="lockstep_w")),
+)
+N_CHECK = 3  # members checked against a tight single-trajectory reference
+
+
+def _kite_batch(case_, members):
+    """`members` wind kites with EA and the wind speed spread +-20 % (seeded)."""
+    S = case_.system
     rng = np.random.default_rng(0)
     base = np.array([float(S.links[0].tether.EA), 5.0])
     values = base * rng.uniform(0.8, 1.2, (members, 2))
     names = ["tether.EA", "wind.speed_ref"]
     if "wind.speed_ref" not in S.parameter_refs():
         names[1] = [n for n in S.parameter_refs() if n.startswith("wind.")][0]
-    sysb = kj.batch_parameters(S, names, values)
-    y0s = jnp.broadcast_to(y0, (members, y0.shape[0]))
+    return kj.batch_parameters(S, names, values)
+
+
+def _references(case_, sysb, t1, ts):
+    """Tsit5 at rtol = atol = 1e-10 for the first N_CHECK members: (positions of
+    both bodies, tether tension at the main canopy) at `ts`."""
+    refs = []
+    for b in range(N_CHECK):
+        s = jax.tree_util.tree_map(lambda x, b=b: x[b], sysb)
+        ref = kj.simulate(s, case_.y0, 0.0, t1, ts=ts, controls=case_.controls,
+                          rtol=1e-10, atol=1e-10, max_steps=2_000_000)  # fmt: skip
+        refs.append(_observed(s, ref, case_.controls))
+    return refs
+
+
+def _observed(system, tr, controls):
+    pos = jnp.concatenate([tr.ys[:, :3], tr.ys[:, 13:16]], axis=1)
+    return pos, tr.outputs(system, controls)["tether.tension_a"]
+
+
+def _member_errors(case_, sysb, tr, refs):
+    """Largest body position error (m) and tension error (relative to the mean
+    tension) over the checked members."""
+    pos_err, ten_err = 0.0, 0.0
+    for b, (pos_r, ten_r) in enumerate(refs):
+        s = jax.tree_util.tree_map(lambda x, b=b: x[b], sysb)
+        one = jax.tree_util.tree_map(lambda x, b=b: x[b], tr)
+        pos, ten = _observed(s, one, case_.controls)
+        pos_err = max(pos_err, float(jnp.max(jnp.abs(pos - pos_r))))
+        rel = jnp.max(jnp.abs(ten[1:] - ten_r[1:])) / jnp.mean(jnp.abs(ten_r))
+        ten_err = max(ten_err, float(rel))
+    return pos_err, ten_err
+
+
+def ensemble(case_, members, t1, rtol, only=(), refs=None):
+    """`members` wind kites with EA and the wind speed spread +-20 %, 1 s."""
+    c = case_.controls
+    sysb = _kite_batch(case_, members)
+    y0s = jnp.broadcast_to(case_.y0, (members, case_.y0.shape[0]))
     ts = jnp.linspace(0.0, t1, 11)
+    refs = _references(case_, sysb, t1, ts) if refs is None else refs
     rows = []
-    methods = (
-        ("vmap, IMEX KenCarp4", dict(solver=kj.imex_solver(4))),
-        ("vmap, W-method RosenbrockW", dict(solver=kj.RosenbrockW())),
-        ("lockstep DP5 (explicit)", dict(method="lockstep")),
-    )
-    for name, kw in methods:
+    for name, kw in ENSEMBLE_METHODS:
         if only and not any(o in name for o in only):
             continue
 
@@ -188,25 +241,35 @@ def ensemble(case_, members, t1, rtol, only=()):
         tr, wall, cpu = timed(go)
         agg_w, agg_c = members * t1 / wall, members * t1 / cpu
         ok = int(np.sum(np.asarray(tr.success)))
+        pos_err, ten_err = _member_errors(case_, sysb, tr, refs)
         rows.append(
             dict(
                 method=name,
                 members=members,
                 t1=t1,
+                rtol=rtol,
                 wall=wall,
                 cpu=cpu,
                 compile=first - wall,
                 agg_wall=agg_w,
                 agg_cpu=agg_c,
+                us_member=1e6 * cpu / members,
+                steps_mean=float(np.mean(np.asarray(tr.num_steps))),
+                steps_max=int(np.max(np.asarray(tr.num_steps))),
                 ok=ok,
+                pos_err=pos_err,
+                tension_err=ten_err,
             )
         )
         print(
-            f"ensemble {members} x {t1} s, {name}: {agg_w:.0f}x real time aggregate wall "
-            f"({agg_c:.0f}x cpu), {ok} succeeded, compile {first - wall:.0f} s",
+            f"ensemble {members} x {t1} s, rtol {rtol:.0e}, {name}: {agg_w:.0f}x real "
+            f"time aggregate wall ({agg_c:.0f}x cpu, {1e6 * cpu / members:.0f} us cpu "
+            f"per member), steps mean {rows[-1]['steps_mean']:.0f} max "
+            f"{rows[-1]['steps_max']}, {ok} succeeded, pos err {pos_err:.1e} m, "
+            f"tension err {ten_err:.1e}, compile {first - wall:.0f} s",
             flush=True,
         )
-    return rows
+    return rows, refs
 
 
 def figure(rows, EAs):
@@ -272,13 +335,17 @@ def table(scal, kite, ens):
         )
     lines += [
         "",
-        "| ensemble | members x s | aggregate x real time wall (CPU) | ok | compile s |",
-        "|---|---|---|---|---|",
+        "| ensemble | members x s | rtol | aggregate x real time wall (CPU) | "
+        "CPU us per member | steps mean / max | ok | pos err (m) | tension err (rel) "
+        "| compile s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in ens:
         lines.append(
-            f"| {r['method']} | {r['members']} x {r['t1']} | {r['agg_wall']:.0f} "
-            f"({r['agg_cpu']:.0f}) | {r['ok']} | {r['compile']:.0f} |"
+            f"| {r['method']} | {r['members']} x {r['t1']} | {r['rtol']:.0e} | "
+            f"{r['agg_wall']:.0f} ({r['agg_cpu']:.0f}) | {r['us_member']:.0f} | "
+            f"{r['steps_mean']:.0f} / {r['steps_max']} | {r['ok']} | "
+            f"{r['pos_err']:.1e} | {r['tension_err']:.1e} | {r['compile']:.0f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -292,6 +359,7 @@ def main():
         help="substrings of the ensemble methods to run (default: all)",
     )  # fmt: skip
     p.add_argument("--kite-rtols", type=float, nargs="*", default=[1e-6, 1e-5])
+    p.add_argument("--ensemble-rtols", type=float, nargs="*", default=[1e-6])
     p.add_argument("--kite-t1", type=float, default=20.0)
     p.add_argument("--ensemble-t1", type=float, default=1.0)
     p.add_argument("--Ns", type=int, nargs="*", help="segment counts (default: all)")
@@ -302,6 +370,10 @@ def main():
     )
     p.add_argument("--skip-scaling", action="store_true")
     p.add_argument("--skip-kite", action="store_true", help="and the ensemble")
+    p.add_argument(
+        "--skip-single", action="store_true",
+        help="skip the single wind-kite runs (the ensembles only)",
+    )  # fmt: skip
     args = p.parse_args()
     if args.merge:
         rows = {}
@@ -322,14 +394,27 @@ def main():
     if scal:
         figure(scal, EAs)
     kite, ens = [], []
-    if not args.skip_kite:
+    if args.skip_single:
+        case_ = _kite_case()
+    elif not args.skip_kite:
         case_, kite = wind_kite(args.kite_t1, tuple(args.kite_rtols))
+    if not args.skip_kite:
+        refs = {}
         for m in args.members:
-            ens += ensemble(
-                case_, m, args.ensemble_t1, 1e-6, tuple(args.ensemble_methods)
-            )
+            for rtol in args.ensemble_rtols:
+                rows, refs[m] = ensemble(
+                    case_,
+                    m,
+                    args.ensemble_t1,
+                    rtol,
+                    tuple(args.ensemble_methods),
+                    refs.get(m),
+                )
+                ens += rows  # fmt: skip
     text = table(scal, kite, ens)
     stem = "kite" if args.skip_scaling else ("scaling" if args.skip_kite else "all")
+    if args.skip_single:
+        stem = "ensemble_M" + "-".join(map(str, args.members))
     stem += "_N" + "-".join(map(str, Ns)) if args.Ns else ""
     (OUT / f"table_{stem}.md").write_text(text)
     (OUT / f"results_{stem}.json").write_text(

@@ -295,9 +295,9 @@ def _batched_functions(
     states with the members last, `(n, B)`. Each member's parameter-only work
     (`AbstractSystem.prepare`: mass matrices, their factors) is done here, once per
     solve and before the time loop, as [`simulate`][] does. `jacobian=True` also
-    returns the batched Jacobian and time derivative `(t, y) -> ((B, n, n), (n, B))`
-    of the stiff part (`vector_field_implicit` where the system has one, else
-    `vector_field`)."""
+    returns the batched Jacobian `(t, y) -> (B, n, n)` and time derivative `(t, y) ->
+    (n, B)` of the stiff part (`vector_field_implicit` where the system has one,
+    else `vector_field`), as a pair."""
     sysb = _prepared(sysb)
     dyn, static = eqx.partition(sysb, eqx.is_array)
     if controls_batched:
@@ -318,16 +318,25 @@ def _batched_functions(
 
         return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=1)(dyn, dyn_c, t, y)
 
+    def stiff(d, dc):
+        s, c = member(d, dc)
+        return getattr(s, "vector_field_implicit", s.vector_field), c
+
     def jac(t, y):
         def one(d, dc, t_, y_):
-            s, c = member(d, dc)
-            f = getattr(s, "vector_field_implicit", s.vector_field)
-            f_t = jax.jvp(lambda tt: f(tt, y_, c), (t_,), (jnp.ones_like(t_),))[1]
-            return jax.jacfwd(lambda x: f(t_, x, c))(y_), f_t
+            f, c = stiff(d, dc)
+            return jax.jacfwd(lambda x: f(t_, x, c))(y_)
 
-        return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=(0, 1))(dyn, dyn_c, t, y)
+        return jax.vmap(one, in_axes=(0, c_axis, 0, 1))(dyn, dyn_c, t, y)
 
-    extra = (jac,) if jacobian else ()
+    def dfdt(t, y):
+        def one(d, dc, t_, y_):
+            f, c = stiff(d, dc)
+            return jax.jvp(lambda tt: f(tt, y_, c), (t_,), (jnp.ones_like(t_),))[1]
+
+        return jax.vmap(one, in_axes=(0, c_axis, 0, 1), out_axes=1)(dyn, dyn_c, t, y)
+
+    extra = ((jac, dfdt),) if jacobian else ()
     first = eqx.combine(jax.tree_util.tree_map(lambda x: x[0], dyn), static)
     if not (stop_at_ground and first.termination_height(t0, y0b[0]) is not None):
         return (field, None, *extra)
@@ -355,8 +364,10 @@ def _lockstep_shard(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, opts):
         )
         times = (y0, t0, t1, ts)
         if w:
-            field, height, jac = fns
-            return lockstep_w(field, jac, height, *times, jump_ts=jump_ts, **solve_opts)
+            field, height, (jac, dfdt) = fns
+            return lockstep_w(
+                field, jac, height, *times, jump_ts=jump_ts, dfdt=dfdt, **solve_opts
+            )
         return lockstep_dp5(*fns, *times, jump_ts=jump_ts, **solve_opts)
 
     return _map_chunks(solve, sysb, y0b, ctrl, chunk, controls_batched)

@@ -29,10 +29,12 @@ def _relaxation(ks, scale=1.0):
         return -ks[None, :] * (y - jnp.cos(t)[None, :])
 
     def jac(t, y):
-        J = (-scale * ks)[:, None, None] * jnp.ones((1, 1, 1))
-        return J, -scale * ks[None, :] * jnp.sin(t)[None, :]
+        return (-scale * ks)[:, None, None] * jnp.ones((1, 1, 1))
 
-    return field, jac
+    def dfdt(t, y):
+        return -scale * ks[None, :] * jnp.sin(t)[None, :]
+
+    return field, jac, dfdt
 
 
 def _exact(ks, t, y0):
@@ -47,12 +49,13 @@ def _exact(ks, t, y0):
 def _fixed_step_orders(ks, scale, hs):
     """Observed orders between successive fixed steps `hs` (rows) per member
     (columns), from the smooth solution's initial value; and the errors."""
-    field, jac = _relaxation(ks, scale)
+    field, jac, dfdt = _relaxation(ks, scale)
     ts = jnp.array([T1])
     y0 = ks**2 / (1 + ks**2)
     run = jax.jit(
         lambda h: lockstep_w(field, jac, None, y0[:, None], 0.0, T1, ts, rtol=1.0,
-                             atol=1.0, dt0=h, max_steps=10_000, adaptive=False)
+                             atol=1.0, dt0=h, max_steps=10_000, dfdt=dfdt,
+                             adaptive=False)
     )  # fmt: skip
     errs = []
     for h in hs:
@@ -91,13 +94,13 @@ def test_error_control_reaches_the_tolerance():
     # time (dense output) the global error is within 30 tolerances (measured 1-19),
     # and the steps grow as the tolerance is relaxed.
     ks = jnp.array([1e2, 1e3, 1e4])
-    field, jac = _relaxation(ks)
+    field, jac, dfdt = _relaxation(ks)
     ts = jnp.linspace(0.0, T1, 21)
     y0 = jnp.zeros((3, 1))
     exact = np.asarray(_exact(ks, ts, 0.0))
     run = jax.jit(
         lambda tol: lockstep_w(field, jac, None, y0, 0.0, T1, ts, rtol=tol, atol=tol,
-                               dt0=None, max_steps=100_000)
+                               dt0=None, max_steps=100_000, dfdt=dfdt)
     )  # fmt: skip
     steps = []
     for tol in (1e-4, 1e-6, 1e-8):
