@@ -15,20 +15,22 @@ states, against 13 us for a pair of batched triangular solves); the inverse come
 a recursive 2 x 2 partitioning (batched matrix products, 6-15x faster there than
 `jnp.linalg.inv`).
 
-`J` (batched `jacfwd`) and the time derivative `f_t` of the same part are formed for
-the WHOLE batch every `refresh` loop iterations (an epoch), `W^-1` at the start of
-each block of iterations inside an epoch; a block ends when a running member's next
-step has moved by more than a factor `1 + max_ratio` from the `h_W` its `W` was
-formed with (batch-global predicates). The matrices are loop constants of nested
-`lax.while_loop`s (epochs, blocks, iterations): a `lax.cond` around their refresh
-inside one loop copied them at every iteration (measured +8 us per member and matrix
-for 80 states), and under `vmap` it would become a select, every member paying the
-refresh every step. Within a block a member integrates with the matrix `J h_W / h`:
-still a W-method of order 3, but on stiff problems a stale `h_W` costs accuracy and
-steps (measured on the stiff relaxation test), hence the trigger. With
-`max_ratio=inf` a member's blocks are exactly its epochs and its steps do not depend
-on the others (results equal to an unbatched run to rounding); with the trigger,
-members share the refresh times (results agree to the tolerance).
+`J` (batched `jacfwd`), the time derivative `f_t` of the same part and `W^-1` are
+formed for the WHOLE batch at the start of each block of at most `refresh` loop
+iterations; a block ends early when a running member's next step has moved by more
+than a factor `1 + max_ratio` from the `h_W` its `W` was formed with (batch-global
+predicates). The matrices are loop constants of nested `lax.while_loop`s (blocks,
+iterations): a `lax.cond` around their refresh inside one loop copied them at every
+iteration (measured +8 us per member and matrix for 80 states), and under `vmap` it
+would become a select, every member paying the refresh every step. Within a block a
+member integrates with the matrix `J h_W / h`: still a W-method of order 3, but on
+stiff problems a stale `h_W` costs accuracy and steps (measured on the stiff
+relaxation test), hence the trigger; a stale `J` cost steps on the wind kite
+(re-forming `J` only every 20 iterations and `W` per block: 362 iterations against
+300, 64 members, rtol 1e-5). With `max_ratio=inf` every block is `refresh`
+iterations long and a member's steps do not depend on the others (results equal to
+an unbatched run to rounding); with the trigger, members share the refresh times
+(results agree to the tolerance).
 
 Details as in `_lockstep.py` (shared helpers): steps land on `t1` and on both sides of
 each of `jump_ts`; saves and ground impact from the dense output, here the cubic
@@ -163,55 +165,40 @@ def _make_step(field, height, t1, ts_ext, jumps_ext, opts):
     return step_all
 
 
-def _make_epoch(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps):
-    """One Jacobian epoch: `J` formed for the whole batch, then `refresh` iterations
-    (fewer at the end) in blocks, each block with `W^-1` (and `f_t`) formed afresh
-    with every member's next step `h_W` and ended early when a running member's next step
-    moves by more than a factor `1 + max_ratio` from it. The matrices are loop
-    constants of the loops inside (a `lax.cond` around their refresh would copy them
-    at every iteration: measured +8 us per member and matrix for 80 states)."""
+def _make_block(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps):
+    """One block of iterations: `J`, `f_t` and `W^-1` formed for the whole batch with
+    every member's next step `h_W`, then up to `refresh` iterations, fewer when a
+    running member's next step moves by more than a factor `1 + max_ratio` from its
+    `h_W`. The matrices are loop constants of the inner loop (a `lax.cond` around
+    their refresh would copy them at every iteration: measured +8 us per member and
+    matrix for 80 states)."""
     step_all = _make_step(field, height, t1, ts_ext, jumps_ext, opts)
     running = _running(max_steps)
     grow = 1.0 + opts["max_ratio"]
-    refresh = opts["refresh"]
 
-    def steps(c, age, J):
-        """A block: `W^-1` and up to `refresh - age` iterations with it."""
+    def block(carry):
+        c, n_blocks = carry
         h_W = jax.lax.stop_gradient(c.dt)
-        Winv = _inverse_W(J, h_W)
+        J = jax.lax.stop_gradient(jac(c.t, c.y))
         f_t = jnp.zeros_like(c.y) if dfdt is None else dfdt(c.t, c.y)
         f_t = jax.lax.stop_gradient(f_t)
+        Winv = _inverse_W(J, h_W)
 
         def cond(s):
-            c_, age_, moved = s
-            return (age_ < refresh) & ~moved & running(c_)
+            c_, n, moved = s
+            return (n < opts["refresh"]) & ~moved & running(c_)
 
         def body(s):
-            c_, age_, _ = s
+            c_, n, _ = s
             c_ = step_all(c_, Winv, f_t)
             off = (c_.dt > grow * h_W) | (grow * c_.dt < h_W)
-            return c_, age_ + 1, jnp.any((c_.status == _RUNNING) & off)
+            return c_, n + 1, jnp.any((c_.status == _RUNNING) & off)
 
-        c, age, _ = jax.lax.while_loop(cond, body, (c, age, jnp.asarray(False)))
-        return c, age
+        init = (c, jnp.asarray(0, jnp.int32), jnp.asarray(False))
+        c, _, _ = jax.lax.while_loop(cond, body, init)
+        return c, n_blocks + 1
 
-    def epoch(carry):
-        c, counts = carry
-        J = jax.lax.stop_gradient(jac(c.t, c.y))
-
-        def cond(s):
-            return (s[1] < refresh) & running(s[0])
-
-        def body(s):
-            c_, age, n_inv = s
-            c_, age = steps(c_, age, J)
-            return c_, age, n_inv + 1
-
-        zero = jnp.asarray(0, jnp.int32)
-        c, _, n_inv = jax.lax.while_loop(cond, body, (c, zero, zero))
-        return c, counts + jnp.stack([jnp.ones_like(n_inv), n_inv])
-
-    return epoch
+    return block
 
 
 def check_w_options(refresh, max_ratio) -> None:
@@ -260,16 +247,17 @@ def lockstep_w(
     - `height`: batched termination height `(t, y) -> (B,)`, or `None`.
     - `y0` `(B, n)`, `t0`, `t1`, `ts`, `rtol`, `atol`, `dt0`, `max_steps`, `jump_ts`:
       as for `lockstep_dp5`.
-    - `refresh`: loop iterations between Jacobians (static, default 20).
-    - `max_ratio`: `W^-1` is re-formed when a running member's step exceeds
-      `(1 + max_ratio) h_W` (default 1.0; `inf`: only every `refresh` iterations,
-      which makes every member's result independent of the others').
+    - `refresh`: most loop iterations between Jacobians (static, default 20).
+    - `max_ratio`: `J` and `W^-1` are re-formed sooner when a running member's next
+      step leaves `[h_W / (1 + max_ratio), (1 + max_ratio) h_W]` (default 1.0;
+      `inf`: every `refresh` iterations, which makes every member's result
+      independent of the others').
     - `dfdt`: the batched time derivative of the same part, `(t, y) -> (n, B)`
-      (Rosenbrock's `h^2 gamma_i f_t` term, formed with each `W^-1`), or `None`
+      (Rosenbrock's `h^2 gamma_i f_t` term, formed with `J`), or `None`
       (zero: autonomous stiff part).
     - `adaptive`: `False` for fixed steps `dt0` (every step accepted; tests).
-    - `return_counts`: also return `dict(iterations, n_jac, n_inv)` (loop
-      iterations, Jacobians, inverses of `W`, each for the whole batch).
+    - `return_counts`: also return `dict(iterations, blocks)` (loop iterations, and
+      blocks: Jacobians with inverses of `W`, each for the whole batch).
 
     **Returns:** a [`Trajectory`][] with a leading member axis on every field (and
     the counts).
@@ -280,14 +268,12 @@ def lockstep_w(
     carry, ts_ext, jumps_ext = _start(
         field, y0, t0, t1, ts, jump_ts, rtol, atol, dt0, order=3
     )
-    carry = (_Carry(**carry), jnp.zeros(2, jnp.int32))
+    carry = (_Carry(**carry), jnp.asarray(0, jnp.int32))
     opts = dict(rtol=rtol, atol=atol, refresh=int(refresh),
                 max_ratio=float(max_ratio), adaptive=bool(adaptive))  # fmt: skip
-    epoch = _make_epoch(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps)
+    block = _make_block(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps)
     running = _running(max_steps)
-    c, counts = jax.lax.while_loop(lambda x: running(x[0]), epoch, carry)
+    c, n_blocks = jax.lax.while_loop(lambda x: running(x[0]), block, carry)
     if return_counts:
-        return _trajectory(c, ts, t1), dict(
-            iterations=c.i, n_jac=counts[0], n_inv=counts[1]
-        )
+        return _trajectory(c, ts, t1), dict(iterations=c.i, blocks=n_blocks)
     return _trajectory(c, ts, t1)
