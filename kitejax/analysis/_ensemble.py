@@ -35,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..systems._base import AbstractSystem
 from ._lockstep import check_times, lockstep_dp5
 from ._lockstep_w import check_w_options, lockstep_w
+from ._lockstep_w_sparse import compressed_jacobian, probe_pattern, structure_of_pattern
 from ._simulate import Trajectory, simulate
 
 __all__ = ["batch_parameters", "simulate_ensemble"]
@@ -175,6 +176,13 @@ def simulate_ensemble(
     chunk = None if (chunk_size is None or chunk >= total) else chunk
     if lockstep:
         opts = _lockstep_options(simulate_kwargs, method)
+        if method == "lockstep_w":
+            sparse = opts.pop("sparse")
+            opts["structure"] = (
+                _stiff_structure(sysb, y0b, ctrl, controls_batched, t0)
+                if sparse
+                else None
+            )
         ts = jnp.linspace(t0, t1, 201) if ts is None else ts
         check_times(t0, t1, ts, opts["jump_ts"])
         out = _run_lockstep(
@@ -258,7 +266,7 @@ _DP5_DEFAULTS = dict(
 # The lock-step methods, their options and defaults (kitelock: "lockstep_w").
 _LOCKSTEP_DEFAULTS = {
     "lockstep": _DP5_DEFAULTS,
-    "lockstep_w": {**_DP5_DEFAULTS, "refresh": 20, "max_ratio": 1.0},
+    "lockstep_w": {**_DP5_DEFAULTS, "refresh": 20, "max_ratio": 1.0, "sparse": True},
 }
 _LOCKSTEP_WHAT = {
     "lockstep": "its own Dormand-Prince 5(4)",
@@ -280,7 +288,33 @@ def _lockstep_options(kwargs, method="lockstep") -> dict:
         opts["jump_ts"] = jnp.asarray(opts["jump_ts"], dtype=float)
     if method == "lockstep_w":
         check_w_options(opts["refresh"], opts["max_ratio"])
+        if not isinstance(opts["sparse"], bool):
+            raise ValueError(f"sparse must be True or False, got {opts['sparse']!r}")
     return opts
+
+
+def _stiff_structure(sysb, y0s, ctrl, controls_batched, t0):
+    """The sparsity structure of the stiff part's Jacobian (`_lockstep_w_sparse`)
+    probed on the first member, or `None` (dense) where it does not pay or the
+    inputs are traced (inside `jit`, `jvp`: the probe needs concrete values)."""
+    try:
+        first = jax.tree_util.tree_map(
+            lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, sysb
+        )
+        if controls_batched:
+            c0 = jax.tree_util.tree_map(
+                lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, ctrl
+            )
+        else:
+            c0 = ctrl
+        y0 = np.asarray(y0s[0])
+        t = float(t0)
+    except (TypeError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerArrayConversionError):  # fmt: skip
+        return None
+    s = first.prepare()
+    f = getattr(s, "vector_field_implicit", s.vector_field)
+    return structure_of_pattern(probe_pattern(lambda y: f(t, y, c0), y0))
 
 
 def _prepared(sysb):
@@ -294,7 +328,8 @@ def _batched_functions(
     """The vmapped vector field and termination height of a (shard of a) batch, on
     states with the members last, `(n, B)`. Each member's parameter-only work
     (`AbstractSystem.prepare`: mass matrices, their factors) is done here, once per
-    solve and before the time loop, as [`simulate`][] does. `jacobian=True` also
+    solve and before the time loop, as [`simulate`][] does. `jacobian=True` (or a
+    `_lockstep_w_sparse.Structure`: compressed by its colouring) also
     returns the batched Jacobian `(t, y) -> (B, n, n)` and time derivative `(t, y) ->
     (n, B)` of the stiff part (`vector_field_implicit` where the system has one,
     else `vector_field`), as a pair."""
@@ -325,7 +360,9 @@ def _batched_functions(
     def jac(t, y):
         def one(d, dc, t_, y_):
             f, c = stiff(d, dc)
-            return jax.jacfwd(lambda x: f(t_, x, c))(y_)
+            if jacobian is True:
+                return jax.jacfwd(lambda x: f(t_, x, c))(y_)
+            return compressed_jacobian(lambda x: f(t_, x, c), y_, jacobian)
 
         return jax.vmap(one, in_axes=(0, c_axis, 0, 1))(dyn, dyn_c, t, y)
 
@@ -356,11 +393,18 @@ def _lockstep_shard(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, opts):
     solve_opts = {k: opts[k] for k in ("rtol", "atol", "dt0", "max_steps")}
     w = opts["method"] == "lockstep_w"
     if w:
-        solve_opts.update(refresh=opts["refresh"], max_ratio=opts["max_ratio"])
+        solve_opts.update(refresh=opts["refresh"], max_ratio=opts["max_ratio"],
+                          structure=opts["structure"])  # fmt: skip
 
     def solve(s, y0, c):
         fns = _batched_functions(
-            s, c, controls_batched, opts["stop_at_ground"], t0, y0, jacobian=w
+            s,
+            c,
+            controls_batched,
+            opts["stop_at_ground"],
+            t0,
+            y0,
+            jacobian=(opts["structure"] or True) if w else False,
         )
         times = (y0, t0, t1, ts)
         if w:

@@ -61,6 +61,7 @@ from ._lockstep import (
     _step_end,
     _trajectory,
 )
+from ._lockstep_w_sparse import Structure, factor, solve
 from ._simulate import Trajectory
 
 __all__ = ["lockstep_w"]
@@ -123,7 +124,17 @@ def _inverse_W(J, h):
     return jax.lax.stop_gradient(Winv)
 
 
-def _w_step(field, t, y, f0, dt, Winv, f_t):
+def _factorise(J, h, structure: Structure | None):
+    """`r -> W^-1 r` for `W = I - gamma h J` of every member: the dense inverse, or
+    the reduced one of `_lockstep_w_sparse` (its factors held constant)."""
+    if structure is None:
+        Winv = _inverse_W(J, h)
+        return lambda r: _solve(Winv, r)
+    factors = jax.lax.stop_gradient(factor(J, _W_GAMMA * h, structure, _block_inverse))
+    return lambda r: solve(factors, r, structure)
+
+
+def _w_step(field, t, y, f0, dt, solve_W, f_t):
     """One ROS34PW2 step of every member (transformed form, Hairer & Wanner IV.7.25,
     with the frozen time derivative `f_t` of the stiff part): `(y1, f1, error,
     Hermite data)`."""
@@ -137,7 +148,7 @@ def _w_step(field, t, y, f0, dt, Winv, f_t):
             f = field(t + float(_W_C[i]) * dt, yi)
         rhs = h * f + sum(float(_W_CT[i, j]) * us[j] for j in range(i))
         rhs = rhs + float(_W_GI[i]) * h2_ft
-        us.append(_W_GAMMA * _solve(Winv, rhs))
+        us.append(_W_GAMMA * solve_W(rhs))
     y1 = y + sum(float(_W_M[j]) * us[j] for j in range(4))
     err = sum(float(_W_E[j]) * us[j] for j in range(4))
     f1 = field(t + dt, y1)
@@ -148,11 +159,11 @@ def _make_step(field, height, t1, ts_ext, jumps_ext, opts):
     """One iteration (one step of every running member) with a given `W^-1`."""
     rtol, atol = opts["rtol"], opts["atol"]
 
-    def step_all(c: _Carry, Winv, f_t) -> _Carry:
+    def step_all(c: _Carry, solve_W, f_t) -> _Carry:
         active = c.status == _RUNNING
         step = _step_end(c, t1, ts_ext, jumps_ext)
         dt = step[0]
-        y1, f1, err, dense = _w_step(field, c.t, c.y, c.f, dt, Winv, f_t)
+        y1, f1, err, dense = _w_step(field, c.t, c.y, c.f, dt, solve_W, f_t)
         if opts["adaptive"]:
             accept, dt_next = _control(c.y, y1, f1, err, dt, active, rtol, atol, 3)
         else:  # fixed steps (convergence tests): every finite step accepted
@@ -182,7 +193,7 @@ def _make_block(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps
         J = jax.lax.stop_gradient(jac(c.t, c.y))
         f_t = jnp.zeros_like(c.y) if dfdt is None else dfdt(c.t, c.y)
         f_t = jax.lax.stop_gradient(f_t)
-        Winv = _inverse_W(J, h_W)
+        solve_W = _factorise(J, h_W, opts["structure"])
 
         def cond(s):
             c_, n, moved = s
@@ -190,7 +201,7 @@ def _make_block(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps
 
         def body(s):
             c_, n, _ = s
-            c_ = step_all(c_, Winv, f_t)
+            c_ = step_all(c_, solve_W, f_t)
             off = (c_.dt > grow * h_W) | (grow * c_.dt < h_W)
             return c_, n + 1, jnp.any((c_.status == _RUNNING) & off)
 
@@ -232,6 +243,7 @@ def lockstep_w(
     refresh: int = 20,
     max_ratio: float = 1.0,
     dfdt=None,
+    structure: Structure | None = None,
     adaptive: bool = True,
     return_counts: bool = False,
 ) -> Trajectory:
@@ -255,6 +267,8 @@ def lockstep_w(
     - `dfdt`: the batched time derivative of the same part, `(t, y) -> (n, B)`
       (Rosenbrock's `h^2 gamma_i f_t` term, formed with `J`), or `None`
       (zero: autonomous stiff part).
+    - `structure`: the sparsity of `jac`'s matrices (`_lockstep_w_sparse`): `W^-1`
+      from the reduced system instead of the dense inverse; `None`: dense.
     - `adaptive`: `False` for fixed steps `dt0` (every step accepted; tests).
     - `return_counts`: also return `dict(iterations, blocks)` (loop iterations, and
       blocks: Jacobians with inverses of `W`, each for the whole batch).
@@ -269,7 +283,7 @@ def lockstep_w(
         field, y0, t0, t1, ts, jump_ts, rtol, atol, dt0, order=3
     )
     carry = (_Carry(**carry), jnp.asarray(0, jnp.int32))
-    opts = dict(rtol=rtol, atol=atol, refresh=int(refresh),
+    opts = dict(rtol=rtol, atol=atol, refresh=int(refresh), structure=structure,
                 max_ratio=float(max_ratio), adaptive=bool(adaptive))  # fmt: skip
     block = _make_block(field, jac, dfdt, height, t1, ts_ext, jumps_ext, opts, max_steps)
     running = _running(max_steps)

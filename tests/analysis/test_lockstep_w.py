@@ -184,3 +184,47 @@ def test_forward_mode_derivatives_against_finite_differences():
     # the variational equation (test_ensemble_fast's check, here at order 3).
     tols = dict(rtol=1e-11, atol=1e-11)
     forward_mode_check("lockstep_w", tols, rtol=1e-4, atol=1e-5)
+
+
+def _hanging_body(EA):
+    """A 5 kg body with plain drag on a 3-segment thread from an anchor, in wind (the
+    scaling case of experiments/bench_tether_scaling.py, shorter)."""
+    body = kj.Body(
+        kj.MassProperties(5.0, [0.0, 0.0, 0.0], [0.1, 0.1, 0.1, 0, 0, 0]),
+        kj.ApparentMass.zeros(),
+        kj.AxisymmetricAero.plain_drag(0.2, 1.0),
+    )
+    th = kj.LumpedThread(20.0, EA, 0.01, 0.003, 1.1, 0.01, 0.01 * np.sqrt(EA),
+                         n_segments=3)  # fmt: skip
+    link = kj.Link(th, kj.GroundPoint([0, 0, -100.0]), kj.BodyPoint(0))
+    system = kj.TetheredBodies([body], [link], wind=kj.ConstantWind(6.0, 180.0))
+    b = kj.canopy_initial_state([12.0, 0.0, -84.0], seed_angles=[0, 0, 0])
+    return system, system.assemble_state([b])
+
+
+@pytest.mark.slow
+def test_thread_agrees_with_tsit5_positions_and_tension():
+    # Two stiffnesses in one batch (EA 2e4 and 2e5 N: axial modes |lambda| ~ 400 and
+    # 1300 1/s), 0.5 s: body and node positions and the tension at the anchor agree
+    # with Tsit5 at rtol 1e-10.
+    system, y0 = _hanging_body(2e4)
+    sysb = batch_parameters(system, ["tether.EA"], jnp.array([[2e4], [2e5]]))
+    ts = jnp.linspace(0.0, 0.5, 11)
+    tr = simulate_ensemble(sysb, jnp.stack([y0, y0]), 0.0, 0.5, ts=ts,
+                           method="lockstep_w", rtol=1e-8, atol=1e-8)  # fmt: skip
+    assert np.all(np.asarray(tr.success))
+    for b in range(2):
+        s = _member(sysb, b)
+        ref = kj.simulate(s, y0, 0.0, 0.5, ts=ts, rtol=1e-10, atol=1e-10,
+                          max_steps=1_000_000)  # fmt: skip
+        one = jax.tree_util.tree_map(lambda x, b=b: x[b], tr)
+        np.testing.assert_allclose(
+            np.asarray(one.ys), np.asarray(ref.ys), rtol=1e-6, atol=1e-5
+        )
+        T = np.asarray(one.outputs(s)["tether.tension_a"])
+        T_ref = np.asarray(ref.outputs(s)["tether.tension_a"])
+        assert np.max(np.abs(T - T_ref)) < 1e-4 * np.mean(np.abs(T_ref))
+    # fewer steps than the explicit lock-step DP5 on the stiffer member
+    dp5 = simulate_ensemble(sysb, jnp.stack([y0, y0]), 0.0, 0.5, ts=ts,
+                            method="lockstep", rtol=1e-8, atol=1e-8)  # fmt: skip
+    assert int(tr.num_steps[1]) < int(dp5.num_steps[1])
