@@ -312,9 +312,17 @@ def _stiff_structure(sysb, y0s, ctrl, controls_batched, t0):
     except (TypeError, jax.errors.ConcretizationTypeError,
             jax.errors.TracerArrayConversionError):  # fmt: skip
         return None
-    s = first.prepare()
+    jac = lambda y: _stiff_jacobian_one(first, t, y, c0)  # noqa: E731
+    return structure_of_pattern(probe_pattern(jac, y0))
+
+
+@eqx.filter_jit
+def _stiff_jacobian_one(system, t, y, controls):
+    """The dense Jacobian of one member's stiff part (for the sparsity probe;
+    compiled once per system structure)."""
+    s = system.prepare()
     f = getattr(s, "vector_field_implicit", s.vector_field)
-    return structure_of_pattern(probe_pattern(lambda y: f(t, y, c0), y0))
+    return jax.jacfwd(lambda x: f(t, x, controls))(y)
 
 
 def _prepared(sysb):

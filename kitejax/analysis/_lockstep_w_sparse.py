@@ -110,11 +110,10 @@ def structure_of_pattern(pattern, min_gain: float = 1.5) -> Structure | None:
     return Structure(pattern, colour, simple, col[simple])
 
 
-def probe_pattern(f, y0, probes: int = 3):
-    """The non-zero pattern of `jacfwd(f)` (one member, concrete) at `y0` and at
-    `probes - 1` nearby states (relative perturbations of 1e-7, seeded; far ones
-    could slacken a thread, whose tension derivative is then exactly zero)."""
-    jac = jax.jit(jax.jacfwd(f))
+def probe_pattern(jac, y0, probes: int = 3):
+    """The non-zero pattern of the Jacobians `jac(y)` (one member, concrete) at `y0`
+    and at `probes - 1` nearby states (relative perturbations of 1e-7, seeded; far
+    ones could slacken a thread, whose tension derivative is then exactly zero)."""
     y0 = np.asarray(y0)
     rng = np.random.default_rng(0)
     pattern = np.asarray(jac(jnp.asarray(y0))) != 0

@@ -228,3 +228,32 @@ def test_thread_agrees_with_tsit5_positions_and_tension():
     dp5 = simulate_ensemble(sysb, jnp.stack([y0, y0]), 0.0, 0.5, ts=ts,
                             method="lockstep", rtol=1e-8, atol=1e-8)  # fmt: skip
     assert int(tr.num_steps[1]) < int(dp5.num_steps[1])
+
+
+def test_structure_of_a_thread_jacobian_and_the_reduced_solve():
+    # The probed pattern of the hanging body's stiff part: its quaternion rows are
+    # empty and its node positions' rows hold one entry (the velocity), so those are
+    # eliminated; the coloured Jacobian equals jacfwd and the reduced solve the dense
+    # one, at small and at large steps.
+    from kitejax.analysis import _lockstep_w_sparse as sp
+    from kitejax.analysis._lockstep_w import _W_GAMMA
+
+    system, y0 = _hanging_body(2e5)
+    f = jax.jit(lambda y: system.vector_field_implicit(0.0, y, None))
+    st = sp.structure_of_pattern(sp.probe_pattern(jax.jit(jax.jacfwd(f)), y0))
+    n = y0.shape[0]
+    assert st is not None and st.n_colours < n and st.rest.size < n
+    assert {3, 4, 5, 6} <= set(st.simple.tolist())  # the quaternion
+    J = jax.jacfwd(f)(y0)
+    Jc = sp.compressed_jacobian(f, y0, st)
+    np.testing.assert_allclose(np.asarray(Jc), np.asarray(J), rtol=1e-14, atol=1e-16)
+    r = jnp.asarray(np.random.default_rng(0).normal(size=(n, 3)))
+    gh = _W_GAMMA * jnp.array([1e-5, 1e-3, 1e-1])
+    Js = jnp.broadcast_to(J, (3, n, n))
+    x = sp.solve(sp.factor(Js, gh, st, _block_inverse), r, st)
+    W = jnp.eye(n)[None] - gh[:, None, None] * Js
+    np.testing.assert_allclose(
+        np.asarray(jnp.einsum("bij,jb->ib", W, x)), np.asarray(r), atol=1e-9
+    )
+    # a dense pattern gives no structure (dense path)
+    assert sp.structure_of_pattern(np.ones((10, 10), bool)) is None
