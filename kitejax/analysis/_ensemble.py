@@ -133,7 +133,9 @@ def simulate_ensemble(
       `stop_at_ground`, `jump_ts`) or `"lockstep_w"` (the batched W-method
       ROS34PW2 of `kitejax.analysis._lockstep_w` for stiff systems, forward mode
       only; the same options and `refresh`, `max_ratio`: iterations between
-      Jacobians, step growth that re-forms `W`).
+      Jacobians, step change that re-forms them sooner; `sparse`: the Jacobian's
+      pattern probed on the first member, coloured `jvp`s and a reduced `W`, where
+      it pays and the inputs are concrete).
     - `simulate_kwargs`: further options of [`simulate`][] (`rtol`, `atol`,
       `max_steps`, `adjoint`, `solver`, ...).
 

@@ -224,6 +224,12 @@ def test_thread_agrees_with_tsit5_positions_and_tension():
         T = np.asarray(one.outputs(s)["tether.tension_a"])
         T_ref = np.asarray(ref.outputs(s)["tether.tension_a"])
         assert np.max(np.abs(T - T_ref)) < 1e-4 * np.mean(np.abs(T_ref))
+    # the dense linear algebra (sparse=False) gives the same solution to rounding
+    # of the matrix (the same W-method; the reduced inverse is exact)
+    dense = simulate_ensemble(sysb, jnp.stack([y0, y0]), 0.0, 0.5, ts=ts,
+                              method="lockstep_w", rtol=1e-8, atol=1e-8,
+                              sparse=False)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(dense.ys), np.asarray(tr.ys), atol=1e-7)
     # fewer steps than the explicit lock-step DP5 on the stiffer member
     dp5 = simulate_ensemble(sysb, jnp.stack([y0, y0]), 0.0, 0.5, ts=ts,
                             method="lockstep", rtol=1e-8, atol=1e-8)  # fmt: skip
