@@ -35,7 +35,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..systems._base import AbstractSystem
 from ._lockstep import check_times, lockstep_dp5
 from ._lockstep_w import check_w_options, lockstep_w
-from ._lockstep_w_sparse import compressed_jacobian, probe_pattern, structure_of_pattern
+from ._lockstep_w_sparse import compressed_jacobian, stiff_structure
 from ._simulate import Trajectory, simulate
 
 __all__ = ["batch_parameters", "simulate_ensemble"]
@@ -181,9 +181,7 @@ def simulate_ensemble(
         if method == "lockstep_w":
             sparse = opts.pop("sparse")
             opts["structure"] = (
-                _stiff_structure(sysb, y0b, ctrl, controls_batched, t0)
-                if sparse
-                else None
+                stiff_structure(sysb, y0b, ctrl, controls_batched, t0) if sparse else None
             )
         ts = jnp.linspace(t0, t1, 201) if ts is None else ts
         check_times(t0, t1, ts, opts["jump_ts"])
@@ -293,38 +291,6 @@ def _lockstep_options(kwargs, method="lockstep") -> dict:
         if not isinstance(opts["sparse"], bool):
             raise ValueError(f"sparse must be True or False, got {opts['sparse']!r}")
     return opts
-
-
-def _stiff_structure(sysb, y0s, ctrl, controls_batched, t0):
-    """The sparsity structure of the stiff part's Jacobian (`_lockstep_w_sparse`)
-    probed on the first member, or `None` (dense) where it does not pay or the
-    inputs are traced (inside `jit`, `jvp`: the probe needs concrete values)."""
-    try:
-        first = jax.tree_util.tree_map(
-            lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, sysb
-        )
-        if controls_batched:
-            c0 = jax.tree_util.tree_map(
-                lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, ctrl
-            )
-        else:
-            c0 = ctrl
-        y0 = np.asarray(y0s[0])
-        t = float(t0)
-    except (TypeError, jax.errors.ConcretizationTypeError,
-            jax.errors.TracerArrayConversionError):  # fmt: skip
-        return None
-    jac = lambda y: _stiff_jacobian_one(first, t, y, c0)  # noqa: E731
-    return structure_of_pattern(probe_pattern(jac, y0))
-
-
-@eqx.filter_jit
-def _stiff_jacobian_one(system, t, y, controls):
-    """The dense Jacobian of one member's stiff part (for the sparsity probe;
-    compiled once per system structure)."""
-    s = system.prepare()
-    f = getattr(s, "vector_field_implicit", s.vector_field)
-    return jax.jacfwd(lambda x: f(t, x, controls))(y)
 
 
 def _prepared(sysb):

@@ -19,6 +19,7 @@ order with any matrix.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,6 +30,7 @@ __all__ = [
     "factor",
     "probe_pattern",
     "solve",
+    "stiff_structure",
     "structure_of_pattern",
 ]
 
@@ -162,3 +164,35 @@ def solve(factors, r, structure: Structure):
     u_R = mv(Winv_red, r_R + mv(gJ_RS, r_S))
     u_S = r_S + ga_S * u_R[jnp.asarray(st.col_in_rest)]
     return jnp.concatenate([u_R, u_S])[jnp.asarray(st.unorder)]
+
+
+def stiff_structure(sysb, y0s, ctrl, controls_batched, t0):
+    """The sparsity structure of the stiff part's Jacobian (`_lockstep_w_sparse`)
+    probed on the first member, or `None` (dense) where it does not pay or the
+    inputs are traced (inside `jit`, `jvp`: the probe needs concrete values)."""
+    try:
+        first = jax.tree_util.tree_map(
+            lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, sysb
+        )
+        if controls_batched:
+            c0 = jax.tree_util.tree_map(
+                lambda x: np.asarray(x[0]) if eqx.is_array(x) else x, ctrl
+            )
+        else:
+            c0 = ctrl
+        y0 = np.asarray(y0s[0])
+        t = float(t0)
+    except (TypeError, jax.errors.ConcretizationTypeError,
+            jax.errors.TracerArrayConversionError):  # fmt: skip
+        return None
+    jac = lambda y: _stiff_jacobian_one(first, t, y, c0)  # noqa: E731
+    return structure_of_pattern(probe_pattern(jac, y0))
+
+
+@eqx.filter_jit
+def _stiff_jacobian_one(system, t, y, controls):
+    """The dense Jacobian of one member's stiff part (for the sparsity probe;
+    compiled once per system structure)."""
+    s = system.prepare()
+    f = getattr(s, "vector_field_implicit", s.vector_field)
+    return jax.jacfwd(lambda x: f(t, x, controls))(y)
