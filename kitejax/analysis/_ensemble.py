@@ -122,8 +122,10 @@ def simulate_ensemble(
       `jax.lax.map` (default: the whole batch in one vmap; for `"lockstep"`, chunks of
       at most 1000 members per device, which measured fastest on CPU).
     - `shard`: shard the batch over all devices when there is more than one (for
-      `"lockstep"`, from 500 members per device on, where it measured faster). On
-      CPU, several host devices come from
+      `"lockstep"`, from 500 members per device on, where it measured faster;
+      `"lockstep_w"` is not sharded over CPU host devices, where a sharded batch hung
+      in XLA:CPU: run several processes instead). On CPU, several host devices come
+      from
       `XLA_FLAGS=--xla_force_host_platform_device_count=N` set before `jax` is
       imported (use N = the number of cores).
     - `method`: `"vmap"` (vmapped [`simulate`][]: any diffrax solver and adjoint,
@@ -148,10 +150,8 @@ def simulate_ensemble(
         y0s = jnp.broadcast_to(y0s, (n, y0s.shape[0]))
 
     devices = jax.local_devices()  # this process's own (one process: all of them)
-    n_dev = len(devices) if shard else 1
+    n_dev = _n_devices(method, n, shard, devices)
     lockstep = method in _LOCKSTEP_DEFAULTS
-    if lockstep and n < _LOCKSTEP_SHARD_MIN * n_dev:
-        n_dev = 1  # small batches: the per-iteration cost of the sharded loop wins
     if lockstep and chunk_size is None:
         chunk_size = _auto_chunk(n, n_dev)
     chunk = n if chunk_size is None else int(chunk_size)
@@ -251,6 +251,22 @@ _LOCKSTEP_CHUNK = 1000
 # 500 they were even for the planar system and sharding won for the canopy
 # (experiments/bench_scaling.py, bench_canopy_ensemble.py).
 _LOCKSTEP_SHARD_MIN = 500
+
+
+def _n_devices(method: str, n: int, shard: bool, devices) -> int:
+    """How many of `devices` an ensemble of `n` members is sharded over: all with
+    `shard`, except a lock-step batch under `_LOCKSTEP_SHARD_MIN` members per device
+    (the sharded loop's per-iteration cost wins there) and `"lockstep_w"` on CPU host
+    devices: sharded over two, a 1000-member wind-kite batch hung in XLA:CPU with no
+    CPU progress (2026-12-15, also with `--xla_cpu_multi_thread_eigen=false`; not
+    tracked down), so it runs on one device there."""
+    if not shard or len(devices) == 1:
+        return 1
+    if method in _LOCKSTEP_DEFAULTS and n < _LOCKSTEP_SHARD_MIN * len(devices):
+        return 1
+    if method == "lockstep_w" and devices[0].platform == "cpu":
+        return 1
+    return len(devices)
 
 
 def _auto_chunk(n: int, n_dev: int) -> int | None:

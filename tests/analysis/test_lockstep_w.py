@@ -267,3 +267,23 @@ def test_structure_of_a_thread_jacobian_and_the_reduced_solve():
     )
     # a dense pattern gives no structure (dense path)
     assert sp.structure_of_pattern(np.ones((10, 10), bool)) is None
+
+
+def test_shard_choice_keeps_the_w_method_on_one_cpu_device():
+    """`simulate_ensemble`'s device count: the W-method is not sharded over CPU host
+    devices (a sharded 1000-member batch hung there), the others are, lock-step
+    batches only from `_LOCKSTEP_SHARD_MIN` members per device."""
+    from types import SimpleNamespace
+
+    from kitejax.analysis._ensemble import _LOCKSTEP_SHARD_MIN, _n_devices
+
+    cpu2 = [SimpleNamespace(platform="cpu")] * 2
+    gpu2 = [SimpleNamespace(platform="gpu")] * 2
+    big, small = 2 * _LOCKSTEP_SHARD_MIN, 2 * _LOCKSTEP_SHARD_MIN - 1
+    assert _n_devices("lockstep_w", big, True, cpu2) == 1
+    assert _n_devices("lockstep_w", big, True, gpu2) == 2
+    assert _n_devices("lockstep", big, True, cpu2) == 2
+    assert _n_devices("lockstep", small, True, cpu2) == 1
+    assert _n_devices("vmap", 3, True, cpu2) == 2
+    assert _n_devices("vmap", 3, False, cpu2) == 1
+    assert _n_devices("lockstep", big, True, cpu2[:1]) == 1
