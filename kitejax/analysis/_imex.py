@@ -183,6 +183,30 @@ _W_CT = np.diag(1.0 / np.diag(_W_G)) - _W_GINV
 _W_M = _W_B @ _W_GINV
 _W_E = (_W_B - _W_BHAT) @ _W_GINV
 _W_C = _W_A.sum(axis=1)  # stage times
+# gamma_i = sum_j g_ij: the weights of the time derivative in the stages
+# (Hairer & Wanner IV.7.25, non-autonomous form).
+_W_GI = _W_G.sum(axis=1)
+
+
+def w_stages(field, t, dt, h, y, f0, solve_W, h2_ft=None):
+    """The four stages of ROS34PW2 in the transformed form (Hairer & Wanner IV.7.25):
+    `(y1, error estimate)`. `field(t, y)` is the vector field, `solve_W(r)` gives
+    `W^-1 r` for `W = I - gamma h_W J`; `dt` is the step in the stage times, `h` the
+    same step shaped to multiply the state (one trajectory: both the scalar step; a
+    lock-step batch `(B,)` and `(1, B)`); `h2_ft`: `h^2 f_t` of a non-autonomous stiff
+    part (Rosenbrock's `gamma_i h^2 f_t` term), or `None` (left out)."""
+    us = []
+    for i in range(4):
+        f = f0
+        if i > 0:
+            yi = y + sum(float(_W_AT[i, j]) * us[j] for j in range(i))
+            f = field(t + float(_W_C[i]) * dt, yi)
+        rhs = h * f + sum(float(_W_CT[i, j]) * us[j] for j in range(i))
+        if h2_ft is not None:
+            rhs = rhs + float(_W_GI[i]) * h2_ft
+        us.append(_W_GAMMA * solve_W(rhs))
+    y1 = y + sum(float(_W_M[j]) * us[j] for j in range(4))
+    return y1, sum(float(_W_E[j]) * us[j] for j in range(4))
 
 
 class _WState(eqx.Module):
@@ -275,16 +299,10 @@ class RosenbrockW(diffrax.AbstractAdaptiveSolver):
             made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state.f0
         )
         J, age, W_lu, h_W = self._update(terms, t0, y0, args, h, solver_state, made_jump)
-        us = []
-        for i in range(4):
-            f = f0
-            if i > 0:
-                yi = y0 + sum(float(_W_AT[i, j]) * us[j] for j in range(i))
-                f = terms.vf(t0 + float(_W_C[i]) * h, yi, args)
-            rhs = h * f + sum(float(_W_CT[i, j]) * us[j] for j in range(i))
-            us.append(_W_GAMMA * _lu_solve(*W_lu, rhs))
-        y1 = y0 + sum(float(_W_M[j]) * us[j] for j in range(4))
-        y_error = sum(float(_W_E[j]) * us[j] for j in range(4))
+        y1, y_error = w_stages(
+            lambda t, y: terms.vf(t, y, args), t0, h, h, y0, f0,
+            lambda r: _lu_solve(*W_lu, r),
+        )  # fmt: skip
         f1 = terms.vf(t1, y1, args)
         dense_info = dict(y0=y0, y1=y1, k0=h * f0, k1=h * f1)
         ok = jnp.all(jnp.isfinite(y1))

@@ -50,7 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._imex import _W_AT, _W_C, _W_CT, _W_E, _W_G, _W_GAMMA, _W_M
+from ._imex import _W_GAMMA, w_stages
 from ._lockstep import (
     _RUNNING,
     _advance,
@@ -65,10 +65,6 @@ from ._lockstep_w_sparse import Structure, factor, solve
 from ._simulate import Trajectory
 
 __all__ = ["lockstep_w"]
-
-# gamma_i = sum_j g_ij: the weights of the time derivative in the stages
-# (Hairer & Wanner IV.7.25, non-autonomous form).
-_W_GI = _W_G.sum(axis=1)
 
 
 def _hermite(dense, s):
@@ -139,18 +135,7 @@ def _w_step(field, t, y, f0, dt, solve_W, f_t):
     with the frozen time derivative `f_t` of the stiff part): `(y1, f1, error,
     Hermite data)`."""
     h = dt[None, :]
-    h2_ft = h * h * f_t
-    us = []
-    for i in range(4):
-        f = f0
-        if i > 0:
-            yi = y + sum(float(_W_AT[i, j]) * us[j] for j in range(i))
-            f = field(t + float(_W_C[i]) * dt, yi)
-        rhs = h * f + sum(float(_W_CT[i, j]) * us[j] for j in range(i))
-        rhs = rhs + float(_W_GI[i]) * h2_ft
-        us.append(_W_GAMMA * solve_W(rhs))
-    y1 = y + sum(float(_W_M[j]) * us[j] for j in range(4))
-    err = sum(float(_W_E[j]) * us[j] for j in range(4))
+    y1, err = w_stages(field, t, dt, h, y, f0, solve_W, h * h * f_t)
     f1 = field(t + dt, y1)
     return y1, f1, err, (y, y1, h * f0, h * f1)
 

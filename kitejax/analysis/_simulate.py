@@ -123,8 +123,8 @@ def simulate(
       `"interpolated"` / `kj.InterpolatedAdjoint(rtol=..., atol=...)` (a continuous
       adjoint integrated backward with its own adaptive steps on an interpolant of
       the stored forward: the continuous problem's gradient to its tolerance, 4e-7
-      relative from `"discrete"` and 1.8x faster on the 60 s canopy run; same
-      limits as `"discrete"`).
+      relative from `"discrete"` and 1.5-1.8x faster on the 60 s canopy run, pinned to
+      one core; same limits as `"discrete"`).
     - `stop_at_ground`: end the run when `system.termination_height` crosses zero.
     - `jump_ts`: times of known discontinuities (control steps) for the controller.
 
