@@ -1,0 +1,89 @@
+site_name: kitejax
+site_description: Differentiable simulation and identification of parachute systems in JAX
+repo_name: kitejax
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.suggest
+  palette:
+    - scheme: default
+      primary: indigo
+      toggle:
+        icon: material/brightness-7
+        name: Dark mode
+    - scheme: slate
+      primary: indigo
+      toggle:
+        icon: material/brightness-4
+        name: Light mode
+
+exclude_docs: |
+  gen_cli.py
+  _hooks/
+
+hooks:
+  - docs/gen_cli.py
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - def_list
+  - footnotes
+  - tables
+  - toc:
+      permalink: true
+      toc_depth: 3
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.details
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      check_paths: true
+
+extra_javascript:
+  - _static/mathjax-config.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - autorefs
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_root_heading: true
+            show_root_full_path: false
+            show_source: false
+            show_signature_annotations: false
+            separate_signature: true
+            members_order: source
+            heading_level: 2
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+            scoped_crossrefs: true
+            relative_crossrefs: true
+            filters: ["!^_"]
+            show_submodules: false
+            show_if_no_docstring: true
+            inherited_members: false
+
+nav:
+  - Home: index.md
+  - API reference:
+      - Top level: api/core.md
+      - Physics: api/physics.md
+      - Systems: api/systems.md
+      - Analysis: api/analysis.md
+      - Configuration files: api/config.md
+      - Flight logs: api/logs.md
+      - Identification: api/identify.md
