@@ -79,6 +79,25 @@ plugins:
 
 nav:
   - Home: index.md
+  - Getting started: getting-started.md
+  - Guides:
+      - Planar parachute-load (1964): guides/planar.md
+      - 6-DOF canopy with payload: guides/canopy.md
+      - Tethered bodies and the wind kite: guides/tethered.md
+      - Ground-tethered kite: guides/ground-kite.md
+      - Point-mass descent: guides/descent.md
+      - Fast ensembles and gradients: guides/ensembles.md
+  - Flight logs and channel maps: logs/index.md
+  - Fitting: fitting/index.md
+  - Monte Carlo and sensitivity: studies.md
+  - Command line: cli/index.md
+  - File formats:
+      - System files: reference/system-files.md
+      - Channel maps: reference/channel-map.md
+      - Sensor files: reference/sensors.md
+      - Fit and study tables: reference/fit-and-studies.md
+  - Benchmarks: benchmarks.md
+  - References: references.md
   - API reference:
       - Top level: api/core.md
       - Physics: api/physics.md

@@ -1,6 +1,6 @@
 """Drag areas of the Prometheus drogue and main from the real TeleMega log: one CLI call.
 
-Data: ../shared/data/rocketpy-prometheus-2022 (RocketPy, MIT licence). The log has
+Data: data/flights/prometheus-2022 (RocketPy, MIT licence). The log has
 barometric height, pressure and 1 Hz GPS but no usable IMU during the descent, so the
 system is the `point-mass-descent` kind (`data/systems/prometheus_descent.toml`): a
 16.91 kg point mass under the drogue, then the main, both phase changes read from the
@@ -36,7 +36,7 @@ import kitejax as kj  # noqa: E402
 from kitejax.cli import main as kitejax_cli  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CSV = (ROOT.parent / "shared" / "data" / "rocketpy-prometheus-2022" /
+CSV = (ROOT / "data" / "flights" / "prometheus-2022" /
        "2022-06-24-serial-6583-flight-0003-TeleMega.csv")  # fmt: skip
 SYSTEM = ROOT / "data" / "systems" / "prometheus_descent.toml"
 MAP = ROOT / "data" / "systems" / "telemega_prometheus.map.toml"
