@@ -96,6 +96,18 @@ nav:
       - Channel maps: reference/channel-map.md
       - Sensor files: reference/sensors.md
       - Fit and study tables: reference/fit-and-studies.md
+  - The model:
+      - Overview: model/index.md
+      - Frames and attitude: model/frames.md
+      - Kirchhoff's equations: model/kirchhoff.md
+      - Aerodynamics: model/aerodynamics.md
+      - Atmosphere and wind: model/atmosphere.md
+      - Tethers: model/tethers.md
+      - Multi-body assembly: model/multibody.md
+      - Point-mass descent: model/descent.md
+      - Planar system (1964): model/planar.md
+      - Measurements: model/measurements.md
+      - Estimator: model/estimator.md
   - Benchmarks: benchmarks.md
   - References: references.md
   - API reference:
