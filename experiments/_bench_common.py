@@ -59,3 +59,50 @@ def load_line() -> str:
     except OSError:
         return f"{os.cpu_count()} cores"
     return f"{os.cpu_count()} cores, load average {la:.1f} at the start"
+
+
+DOCS_PAGE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs",
+                         "benchmarks.md")  # fmt: skip
+
+
+def machine_line() -> str:
+    """The machine, the library versions and the load, for a benchmark table."""
+    import platform
+    from importlib import metadata
+
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "-"
+
+    cpu = platform.processor() or platform.machine()
+    libs = ", ".join(f"{n} {version(n)}" for n in ("kitejax", "jax", "diffrax"))
+    return (f"{cpu}, {platform.system()}, Python {platform.python_version()}, {libs}; "
+            f"{load_line()}")  # fmt: skip
+
+
+def docs_block(name: str, table: str, command: str) -> str:
+    """The text of benchmark `name`'s block on the benchmarks page: its table, the
+    machine and versions, the date and the command that produced it."""
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    return (f"<!-- bench: {name} -->\n{table.strip()}\n\n"
+            f"Machine: {machine_line()}; measured {stamp}. Command: `{command}`.\n"
+            f"<!-- /bench: {name} -->")  # fmt: skip
+
+
+def write_docs(name: str, table: str, command: str, page: str = DOCS_PAGE) -> str:
+    """Replace benchmark `name`'s block (between `<!-- bench: name -->` and
+    `<!-- /bench: name -->`) on the benchmarks page by `docs_block(...)`, atomically;
+    the rest of the page is kept. Raises `ValueError` if the page has no such block."""
+    from kitejax import atomic_write_text
+
+    with open(page, encoding="utf-8") as f:
+        text = f.read()
+    start, end = f"<!-- bench: {name} -->", f"<!-- /bench: {name} -->"
+    i, j = text.find(start), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"{page}: no block {start} ... {end}")
+    atomic_write_text(page, text[:i] + docs_block(name, table, command)
+                      + text[j + len(end):])  # fmt: skip
+    return page

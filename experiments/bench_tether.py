@@ -5,13 +5,15 @@ factor of the seed-000 wind-kite system with a 10-segment thread.
 Case: a 5 kg body on a 20 m thread from a ground anchor, swinging in a 6 m/s wind
 (drag on the thread and the body), 2 s simulated, rtol = atol = 1e-6. Wall times are of
 the second call (compilation reported separately). Prints a table and writes it to
-experiments/out/bench_tether/table.md.
+experiments/out/bench_tether/table.md (with `--write-docs`, also into its block of
+docs/benchmarks.md).
 
-    PYTHONPATH=. python experiments/bench_tether.py [--quick]
+    PYTHONPATH=. python experiments/bench_tether.py [--quick] [--write-docs]
 """
 
 import argparse
 import pathlib
+import sys
 import time
 
 import diffrax
@@ -86,6 +88,11 @@ def main():
         default=50,
         help="skip Kvaerno5 above this N (it is slow here)",
     )
+    p.add_argument(
+        "--write-docs",
+        action="store_true",
+        help="write the table into docs/benchmarks.md",
+    )
     args = p.parse_args()
     Ns = (2, 10, 50) if args.quick else (2, 5, 10, 20, 50)
     if args.quick:  # the stiff corner first
@@ -120,6 +127,11 @@ def main():
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "table.md").write_text("\n".join(rows) + "\n")
     print(OUT)
+    if args.write_docs:
+        from _bench_common import write_docs
+
+        command = " ".join(["python experiments/bench_tether.py", *sys.argv[1:]])
+        print(write_docs("bench_tether", "\n".join(rows), command))
 
 
 if __name__ == "__main__":

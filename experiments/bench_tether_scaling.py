@@ -369,6 +369,11 @@ def main():
         help="only redraw scaling.png from every results_scaling*.json written so far",
     )
     p.add_argument("--skip-scaling", action="store_true")
+    p.add_argument(
+        "--write-docs",
+        action="store_true",
+        help="write the tables into docs/benchmarks.md",
+    )
     p.add_argument("--skip-kite", action="store_true", help="and the ensemble")
     p.add_argument(
         "--skip-single", action="store_true",
@@ -412,6 +417,13 @@ def main():
                 )
                 ens += rows  # fmt: skip
     text = table(scal, kite, ens)
+    if args.write_docs:
+        import sys
+
+        from _bench_common import write_docs
+
+        command = " ".join(["python experiments/bench_tether_scaling.py", *sys.argv[1:]])
+        print(write_docs("bench_tether_scaling", text.split("\n", 2)[2], command))
     stem = "kite" if args.skip_scaling else ("scaling" if args.skip_kite else "all")
     if args.skip_single:
         stem = "ensemble_M" + "-".join(map(str, args.members))
