@@ -54,7 +54,7 @@ def _argument_name(action: argparse.Action) -> str:
         return name
     metavar = action.metavar or action.dest.upper()
     if isinstance(metavar, tuple):
-        metavar = " ".join(metavar)
+        return name + f" `{' '.join(metavar)}`"
     if action.nargs in ("+", "*"):
         metavar += " ..."
     elif isinstance(action.nargs, int) and action.nargs > 1:
@@ -63,7 +63,10 @@ def _argument_name(action: argparse.Action) -> str:
 
 
 def _option_row(action: argparse.Action) -> str:
-    text = (action.help or "").replace("|", "\\|").replace("\n", " ")
+    text = (action.help or "").replace("|", "\\|").replace("\n", " ").strip()
+    text = text.replace("<", "&lt;").replace(">", "&gt;")
+    if text and not text.endswith((".", "?", "!")):
+        text += "."
     if action.choices is not None:
         text += " Choices: " + ", ".join(f"`{c}`" for c in action.choices) + "."
     default = action.default

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -82,3 +83,50 @@ def test_write_docs_replaces_only_its_block(tmp_path):
     assert text.endswith(after.split("<!-- /bench: bench_tether -->")[1])
     with pytest.raises(ValueError, match="no block"):
         bc.write_docs("bench_nothing", table, "cmd", str(page))
+
+
+RUNNABLE_RE = re.compile(r"<!-- runnable -->\n```(\w+)\n(.*?)```", re.DOTALL)
+
+
+def _runnable_blocks():
+    out = []
+    for page in sorted((ROOT / "docs").rglob("*.md")):
+        text = page.read_text(encoding="utf-8")
+        for i, m in enumerate(RUNNABLE_RE.finditer(text)):
+            out.append(pytest.param(m.group(1), m.group(2), id=f"{page.stem}-{i}"))
+    return out
+
+
+def _numbers(text: str) -> set[str]:
+    return set(re.findall(r"-?\d+\.\d{3,}", text))
+
+
+@pytest.mark.parametrize("language, code", _runnable_blocks())
+def test_runnable_blocks(language, code, tmp_path):
+    """Code blocks marked `<!-- runnable -->` run from the repository root: Python
+    blocks as scripts, console blocks as `kitejax` commands whose printed numbers must
+    all appear in the real output."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env["KITEJAX_CACHE_DIR"] = str(tmp_path / "cache")
+    if language == "python":
+        script = tmp_path / "block.py"
+        script.write_text(code, encoding="utf-8")
+        proc = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=1200)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        return
+    assert language == "console", language
+    commands = [line[2:] for line in code.splitlines() if line.startswith("$ ")]
+    expected = "\n".join(line for line in code.splitlines() if not line.startswith("$ "))
+    output = ""
+    for command in commands:
+        args = command.split()
+        assert args[0] == "kitejax", command
+        cmd = [sys.executable, "-m", "kitejax.cli", *args[1:]]
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=1200)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        output += proc.stdout
+    missing = _numbers(expected) - _numbers(output)
+    assert not missing, f"documented numbers not printed: {sorted(missing)}"
