@@ -5,7 +5,7 @@ rebuilds the flat state (one member; vmap for batches):
 
 - canopy-payload: `release.altitude` (m), `release.x_N`, `release.y_E` (m),
   `release.theta_deg`, `release.gamma_deg`, `release.phi_deg` (the seed's swing
-  angles, MODEL.md 1), `release.speed` (m/s: magnitude of the ground-relative
+  angles, docs/model/frames.md), `release.speed` (m/s: magnitude of the ground-relative
   velocity, its NED direction kept), `release.p`, `release.q`, `release.r` (rad/s).
   Changing the attitude keeps the NED velocity (the koush's motion at release).
 - planar: `release.alpha_deg`, `release.beta_deg`, `release.theta_rate_deg` (per the

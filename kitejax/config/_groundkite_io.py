@@ -1,5 +1,6 @@
 """System files of kind `ground-kite`: a controlled kite with its suspended kite
-control unit (KCU) on a tether to a ground winch (airborne wind energy; MODEL.md 5).
+control unit (KCU) on a tether to a ground winch (airborne wind energy;
+docs/model/multibody.md).
 
 A configuration of [`TetheredBodies`][]: one rigid body, the kite (the wing with its
 mounted equipment and the KCU, body axes of every kitejax canopy with the origin O at

@@ -1,10 +1,10 @@
 """Canopy aerodynamics: flow angles, polynomial coefficient models, force and moment.
 
-Conventions (MODEL.md 3). Body axes: `x` along the symmetry axis from the canopy towards
-the koush (down in a steady descent), `y` in the glide plane, `z` completing the
-right-handed frame. `v_D` is the velocity of the centre of pressure D **relative to the
-air**, in body axes (in a steady descent the canopy moves along `+x`: `v_D ~ (V, 0, 0)`).
-With `q = 0.5 rho |v_D|^2`, reference area `S` and length `L`:
+Conventions (docs/model/aerodynamics.md). Body axes: `x` along the symmetry axis from
+the canopy towards the koush (down in a steady descent), `y` in the glide plane, `z`
+completing the right-handed frame. `v_D` is the velocity of the centre of pressure D
+**relative to the air**, in body axes (in a steady descent the canopy moves along `+x`:
+`v_D ~ (V, 0, 0)`). With `q = 0.5 rho |v_D|^2`, reference area `S` and length `L`:
 
     F   = -q S [C_x, C_y, C_z]                     (applied at D)
     M_O = r_D x F + q S L [m_x, m_y, m_z]          (about the koush O)
@@ -751,7 +751,8 @@ def seed_main_canopy_aero(
     m_z: Mapping[str, float] | None = None,
     beta: Literal["seed", "smooth"] = "seed",
 ) -> PolynomialAero:
-    """The seed's polynomial structure for the main (steerable) canopy (MODEL.md 3).
+    """The seed's polynomial structure for the main (steerable) canopy
+    (docs/model/aerodynamics.md).
 
     - `C_x = sum_{i,k=0..3} C_x[i, k] alpha1^i delta^k + C_x4 beta1^2`; the seed's
       `C_x0, C_x1, ..., C_x01, C_x11, ..., C_x33` are `C_x[i, k]` with the seed's

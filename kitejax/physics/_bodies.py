@@ -1,6 +1,6 @@
 """Rigid bodies in a fluid: mass properties, apparent mass and Kirchhoff's equations.
 
-Conventions (MODEL.md sections 1-2):
+Conventions (docs/model/frames.md, docs/model/kirchhoff.md):
 
 - Body axes with origin at the koush O; generalised velocity `nu = [v; w]` with `v` the
   velocity of O and `w` the angular velocity, both in body axes.
@@ -14,7 +14,7 @@ Conventions (MODEL.md sections 1-2):
   Its entries enter the matrix with their own sign (the seed's `J_xy - lambda_45`
   combination is `M[3, 4] = -J_xy + lambda_45`).
 
-Kirchhoff's equations in the relative-wind form (MODEL.md 2):
+Kirchhoff's equations in the relative-wind form (docs/model/kirchhoff.md):
 
 `M_RB nu' + C(M_RB nu, nu) + Lambda (nu' - [w_b'; 0]) + C(Lambda nu_r, nu_r) = tau`
 
@@ -60,7 +60,7 @@ LAMBDA_NAMES: tuple[str, ...] = tuple(f"lambda_{i + 1}{j + 1}" for i, j in _UPPE
 _LAMBDA_INDEX = {n: k for k, n in enumerate(LAMBDA_NAMES)}
 INERTIA_NAMES: tuple[str, ...] = ("J_xx", "J_yy", "J_zz", "J_xy", "J_xz", "J_yz")
 
-# Nonzero entries of the presets (MODEL.md 2).
+# Nonzero entries of the presets (docs/model/kirchhoff.md).
 _ONE_PLANE = (
     "lambda_11",
     "lambda_12",
@@ -448,7 +448,7 @@ STATE_LABELS: tuple[str, ...] = ("u", "v", "w", "p", "q", "r")
 
 
 def kirchhoff_coriolis(p: Vec6, nu: Vec6) -> Vec6:
-    """`C(p, [v; w]) = [w x p_l; w x p_a + v x p_l]` (MODEL.md 2)."""
+    """`C(p, [v; w]) = [w x p_l; w x p_a + v x p_l]` (docs/model/kirchhoff.md)."""
     v, w = jnp.split(nu, 2)
     pl, pa = jnp.split(p, 2)
     return jnp.concatenate([cross3(w, pl), cross3(w, pa) + cross3(v, pl)])

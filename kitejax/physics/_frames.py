@@ -1,6 +1,6 @@
 """Frames and attitude: quaternions, direction cosine matrices, Euler and seed angles.
 
-Conventions (MODEL.md section 1):
+Conventions (docs/model/frames.md):
 
 - The inertial frame E is North-East-Down (NED).
 - Quaternions are scalar-first `[w, x, y, z]`, Hamilton product. The attitude
@@ -17,9 +17,9 @@ Conventions (MODEL.md section 1):
   is `a_11`, and `a_21 = cos(gamma) sin(phi)` is missing from the print). All angles
   zero is a canopy hanging straight above its koush: body `x` along NED down.
   (The seed's position equations (5) pair `V_oz` with `+a_i1`; with the right-handed
-  body frame of MODEL.md 1 the auxiliary `x` axis is `-z`, so NED components are
-  `a_i1 (-v_z) + a_i2 v_y + a_i3 v_x`: we follow MODEL.md, the seed's sign of `z` there
-  is another of its print slips or a left-handed convention.)
+  body frame of docs/model/frames.md the auxiliary `x` axis is `-z`, so NED components are
+  `a_i1 (-v_z) + a_i2 v_y + a_i3 v_x`: we follow the model pages, the seed's sign of `z`
+  there is another of its print slips or a left-handed convention.)
 
 Every function handles one example (use `jax.vmap` for batches) and is differentiable.
 """

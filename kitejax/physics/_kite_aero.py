@@ -2,13 +2,13 @@
 kite control unit): lift and drag in the wing's symmetry plane, a side force and
 moments, rate damping, and the drag of the control unit at the bridle point.
 
-Body axes are those of every kitejax canopy (MODEL.md 1, 3): origin O at the bridle
-point (the koush, where the kite control unit hangs and the tether is attached), `x`
-from the wing towards O (along the bridle, towards the ground in flight), `y` along the
-wing's chord towards the leading edge (the flight direction), `z = x cross y` along the
-span. `v_D` is the velocity of the centre of pressure D relative to the air; in
-crosswind flight `v_D ~ V (sin alpha_w, cos alpha_w, 0)`, the air meeting the wing from
-the front and from the bridle side.
+Body axes are those of every kitejax canopy (docs/model/frames.md, aerodynamics.md):
+origin O at the bridle point (the koush, where the kite control unit hangs and the
+tether is attached), `x` from the wing towards O (along the bridle, towards the ground
+in flight), `y` along the wing's chord towards the leading edge (the flight direction),
+`z = x cross y` along the span. `v_D` is the velocity of the centre of pressure D
+relative to the air; in crosswind flight `v_D ~ V (sin alpha_w, cos alpha_w, 0)`, the
+air meeting the wing from the front and from the bridle side.
 
 - Angle of attack **relative to the bridle normal** `alpha_w = atan2(v_x, v_y)`
   (rad; the wing's angle of attack minus its rigging angle, which the depower

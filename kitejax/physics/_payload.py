@@ -1,10 +1,10 @@
 """Compose the mass properties of a canopy and its payload at the koush.
 
-The payload rides the main canopy's koush O (MODEL.md 5); its mass is part of the
-canopy body's mass properties. Everything is expressed about O in the canopy's body
-axes (x from the canopy towards the koush, so a payload hanging below the koush sits at
-`+x`). Inertia vectors are `[J_xx, J_yy, J_zz, J_xy, J_xz, J_yz]` with products of
-inertia `J_xy = integral x y dm` (see `kitejax.physics._bodies`).
+The payload rides the main canopy's koush O (docs/model/kirchhoff.md); its mass is part
+of the canopy body's mass properties. Everything is expressed about O in the canopy's
+body axes (x from the canopy towards the koush, so a payload hanging below the koush
+sits at `+x`). Inertia vectors are `[J_xx, J_yy, J_zz, J_xy, J_xz, J_yz]` with products
+of inertia `J_xy = integral x y dm` (see `kitejax.physics._bodies`).
 
 All functions are differentiable in every input (use them inside a fit to make the
 payload mass a parameter).

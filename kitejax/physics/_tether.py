@@ -1,6 +1,6 @@
 """Tethers: weightless rigid link, weightless elastic link, lumped-mass elastic thread.
 
-One interface, [`AbstractTether`][] (MODEL.md 4, 4a). A tether joins end `a` to end
+One interface, [`AbstractTether`][] (docs/model/tethers.md). A tether joins end `a` to end
 `b`; the assembly (`kitejax.systems.MultiBody`) gives it the positions and velocities
 of its two end points in NED and its unstretched length `L(t)` with its rates (a winch
 changes `L` at its reel-out speed), and the tether returns the forces it applies at its
@@ -558,7 +558,7 @@ class ElasticLink(AbstractTether):
 
 
 class LumpedThread(AbstractTether):
-    """Lumped-mass elastic thread (seed eq 6 discretised; MODEL.md 4a).
+    """Lumped-mass elastic thread (docs/model/tethers.md).
 
     **Arguments:**
 

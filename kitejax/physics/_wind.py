@@ -6,9 +6,9 @@ the east: `W = (0, +speed, 0)`. In general
 `W = -speed * (cos(direction), sin(direction), 0)`.
 
 The wind is horizontal (its down component is zero). Its height gradient `dW/dh`, which
-enters the body-frame rate of the wind in Kirchhoff's equations (MODEL.md 2), comes from
-[`AbstractWind.gradient`][] by forward-mode differentiation of the profile, so every
-profile gets it exactly and for free.
+enters the body-frame rate of the wind in Kirchhoff's equations
+(docs/model/kirchhoff.md), comes from [`AbstractWind.gradient`][] by forward-mode
+differentiation of the profile, so every profile gets it exactly and for free.
 """
 
 import abc

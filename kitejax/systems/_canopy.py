@@ -1,4 +1,5 @@
-"""A single canopy with payload in 6-DOF: the everyday drop-test article (MODEL.md 5).
+"""A single canopy with payload in 6-DOF: the everyday drop-test article
+(docs/model/kirchhoff.md).
 
 One rigid body (canopy + payload mass properties about the koush O), an apparent-mass
 matrix acting on the motion relative to the air, an aerodynamic model (any
@@ -10,11 +11,11 @@ NED (m), unit quaternion body -> NED (scalar first), velocity of O relative to t
 ground in body axes (m/s), angular velocity in body axes (rad/s). Altitude `h = -z_D`;
 the ground (h = 0) ends a simulation.
 
-Equations (MODEL.md 2, see `kitejax.physics.kirchhoff_accelerations`): Kirchhoff's
-equations in the relative-wind form with `tau` = gravity at the centre of mass + the
-aerodynamic wrench at the centre of pressure evaluated with the air-relative velocity `v
-- w_b`. Spatial gradients of the flow other than the vertical wind gradient (through
-`w_b'`) are neglected."""
+Equations (docs/model/kirchhoff.md, see `kitejax.physics.kirchhoff_accelerations`):
+Kirchhoff's equations in the relative-wind form with `tau` = gravity at the centre of
+mass + the aerodynamic wrench at the centre of pressure evaluated with the air-relative
+velocity `v - w_b`. Spatial gradients of the flow other than the vertical wind gradient
+(through `w_b'`) are neglected."""
 
 from __future__ import annotations
 
@@ -80,8 +81,8 @@ def canopy_initial_state(
     **Arguments:**
 
     - `position_ned`: koush position in NED (m); altitude is `-position_ned[2]`.
-    - `seed_angles`: `(theta, gamma, phi)` (rad), MODEL.md 1; zero is a canopy hanging
-      straight above its koush. Give this or `euler321`.
+    - `seed_angles`: `(theta, gamma, phi)` (rad), docs/model/frames.md; zero is a
+      canopy hanging straight above its koush. Give this or `euler321`.
     - `euler321`: `(yaw, pitch, roll)` (rad) of the body axes.
     - `v_body` or `velocity_ned`: velocity of the koush relative to the ground (m/s),
       in body axes or in NED (default: zero).

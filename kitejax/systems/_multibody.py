@@ -1,4 +1,5 @@
-"""Rigid bodies joined by tethers: one assembly for every tethered system (MODEL.md 5).
+"""Rigid bodies joined by tethers: one assembly for every tethered system
+(docs/model/multibody.md).
 
 A [`TetheredBodies`][] system is a tuple of rigid bodies ([`Body`][]: mass properties
 about its reference point O, an apparent-mass matrix, an aerodynamic model; the pieces of
@@ -12,7 +13,7 @@ State (flat): for each body, its 13 entries `[x_N, y_E, z_D, q0..q3, u, v, w, p,
 (as `CanopyPayload`), then each link's own state (none for an elastic link, the slack
 impulse for a rigid link, the node positions then velocities for a thread).
 
-One evaluation is a pipeline of named stages (MODEL.md 4a):
+One evaluation is a pipeline of named stages (docs/model/multibody.md):
 
 1. `_body_stage`: per body, attitude, wind, air data, aerodynamic and gravity wrench,
    Kirchhoff right-hand side and mass matrix `M_RB + Lambda`;

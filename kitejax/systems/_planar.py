@@ -1,4 +1,4 @@
-"""The planar parachute-load system of the 1964 report (seed 001, MODEL.md section 6).
+"""The planar parachute-load system of the 1964 report (docs/model/planar.md).
 
 Two bodies, a canopy and a point-mass load, joined rigidly and moving in a vertical
 plane. Body axes sit at the system's centre of mass, `x` along the parachute axis
@@ -23,7 +23,7 @@ attack `alpha_p = atan2(omega L_2 - v_y, v_x)` (eqs 29-31 before linearisation) 
 `W = (m_p + m_L) g` (the enclosed air's weight is balanced by its buoyancy, report
 eq 8). The moment equation is deliberately *not* Kirchhoff's: the report leaves the
 apparent-mass moment `m_ay L_2 (...)` out of eq 24 because its effect is contained in the
-measured apparent moment of inertia `I_a` (report p. 7, MODEL.md section 6).
+measured apparent moment of inertia `I_a` (report p. 7; docs/model/planar.md).
 
 Parametrisation. The ten physical parameters are stored in the report's dimensionless
 form (eq 35): masses `m/(pi rho r^3)`, inertias `I/(pi rho r^5)`, lengths `L/r`. Written
