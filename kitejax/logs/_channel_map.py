@@ -68,6 +68,9 @@ import numpy as np
 
 from .._toml import ConfigError, Section, TomlDoc, load_toml, loads_toml
 from ._flightlog import Channel, FlightLog, SensorPlacement, kind_dimension
+from ._header_units import header_unit
+from ._sanity import warn_log
+from ._units import _SI, UNITS
 
 __all__ = [
     "UNITS",
@@ -81,68 +84,6 @@ __all__ = [
     "unit_factor",
 ]
 
-# unit -> (family, factor to SI). Temperatures and other affine units are not channel
-# kinds; a column offset covers zero shifts.
-_G0 = 9.80665
-UNITS: dict[str, tuple[str, float]] = {
-    # length
-    "m": ("length", 1.0),
-    "km": ("length", 1000.0),
-    "cm": ("length", 0.01),
-    "mm": ("length", 0.001),
-    "ft": ("length", 0.3048),
-    # speed
-    "m/s": ("speed", 1.0),
-    "km/h": ("speed", 1000.0 / 3600.0),
-    "ft/s": ("speed", 0.3048),
-    "kn": ("speed", 1852.0 / 3600.0),
-    "mph": ("speed", 0.44704),
-    # acceleration
-    "m/s^2": ("acceleration", 1.0),
-    "ft/s^2": ("acceleration", 0.3048),
-    "g": ("acceleration", _G0),
-    # angle
-    "rad": ("angle", 1.0),
-    "deg": ("angle", math.pi / 180.0),
-    # angular rate
-    "rad/s": ("angular_rate", 1.0),
-    "deg/s": ("angular_rate", math.pi / 180.0),
-    "rpm": ("angular_rate", 2.0 * math.pi / 60.0),
-    # pressure
-    "Pa": ("pressure", 1.0),
-    "hPa": ("pressure", 100.0),
-    "kPa": ("pressure", 1000.0),
-    "mbar": ("pressure", 100.0),
-    "bar": ("pressure", 1.0e5),
-    "psi": ("pressure", 6894.757293168361),
-    # force (kg and lb read as kilogram-force and pound-force, as load cells log them)
-    "N": ("force", 1.0),
-    "kN": ("force", 1000.0),
-    "kg": ("force", _G0),
-    "kgf": ("force", _G0),
-    "lbf": ("force", 4.4482216152605),
-    "lb": ("force", 4.4482216152605),
-    # time
-    "s": ("time", 1.0),
-    "ms": ("time", 1.0e-3),
-    "us": ("time", 1.0e-6),
-    "min": ("time", 60.0),
-    # dimensionless
-    "1": ("dimensionless", 1.0),
-    "-": ("dimensionless", 1.0),
-    "%": ("dimensionless", 0.01),
-}
-_SI = {
-    "length": "m",
-    "speed": "m/s",
-    "acceleration": "m/s^2",
-    "angle": "rad",
-    "angular_rate": "rad/s",
-    "pressure": "Pa",
-    "force": "N",
-    "time": "s",
-    "dimensionless": "1",
-}
 _KIND_FAMILY = {
     "position_ned": "length",
     "velocity_ned": "speed",
@@ -335,6 +276,7 @@ def _channel_columns(sec: Section, kind: str) -> list[str]:
         raise sec.error(
             f"'columns' must be a list of column names, got {columns!r}", "columns"
         )
+    _no_repeated_columns(sec, columns)
     d = len(columns)
     if d_kind is not None and d != d_kind:
         raise sec.error(
@@ -343,6 +285,22 @@ def _channel_columns(sec: Section, kind: str) -> list[str]:
             "columns",
         )
     return columns
+
+
+def _no_repeated_columns(sec: Section, columns: list[str]) -> None:
+    """A channel's components must come from different columns (`"x"` and `"x#1"`
+    name the same one)."""
+    seen: dict[str, int] = {}
+    for i, col in enumerate(columns):
+        key = col[: -len("#1")] if col.endswith("#1") else col
+        if key in seen:
+            raise sec.error(
+                f"channel {sec.name.split('.', 1)[-1]!r} names column {col!r} twice "
+                f"(components {seen[key] + 1} and {i + 1} of {columns}); each component "
+                f"needs its own column",
+                "columns",
+            )
+        seen[key] = i
 
 
 def _channel_frame(sec: Section, name: str, kind: str, meta: dict) -> tuple[str, str]:
@@ -723,7 +681,7 @@ class _Table:
 
 def _read_file(path: str) -> str:
     try:
-        with open(path, encoding="utf-8", newline="") as f:
+        with open(path, encoding="utf-8-sig", newline="") as f:  # BOM accepted
             return f.read()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read file: {e.strerror}") from None
@@ -844,8 +802,9 @@ def read_csv_text(
         cmap = channel_map
     else:
         cmap = load_channel_map(channel_map)
-    table = _read_table(path, text, cmap.delimiter, cmap.comment)
+    table = _read_table(path, text.removeprefix("\ufeff"), cmap.delimiter, cmap.comment)
     _check_columns(table, cmap, path)
+    _check_header_units(table, cmap, path)
     idx = _kept_rows(table, cmap)
     t = _time_stamps(table, cmap, idx, path)
     channels = {
@@ -856,7 +815,9 @@ def read_csv_text(
     meta["map"] = cmap.path
     if cmap.phase_column is not None:
         meta.update(_phase_changes(table, cmap, idx, t))
-    return FlightLog(channels=channels, source=path, meta=meta)
+    log = FlightLog(channels=channels, source=path, meta=meta)
+    warn_log(log, cmap)
+    return log
 
 
 def _check_columns(table: _Table, cmap: ChannelMap, path: str) -> None:
@@ -875,6 +836,29 @@ def _check_columns(table: _Table, cmap: ChannelMap, path: str) -> None:
             f"{path}: missing column(s) " + "; ".join(missing) + f". Columns in the "
             f"file: {table.header}"
         )
+
+
+def _check_header_units(table: _Table, cmap: ChannelMap, path: str) -> None:
+    """Stage: a unit written in a column header (`height (m)`, `t_ms`, `Altitude
+    (Ft-AGL)`) must be the map's unit for that column (same factor to SI)."""
+    pairs = [(cmap.time_column, cmap.time_unit, "time", cmap.time_where)]
+    for spec in cmap.channels:
+        pairs += [
+            (col, u, f"channel {spec.name!r}", spec.columns_where)
+            for col, u in zip(spec.columns, spec.units, strict=True)
+        ]
+    for col, unit, what, where in pairs:
+        family, factor = UNITS[unit]
+        if family == "dimensionless":
+            continue
+        header = table.header[table.index[col]]
+        said = header_unit(header, family)
+        if said is not None and not math.isclose(UNITS[said][1], factor, rel_tol=1e-9):
+            raise ConfigError(
+                f"{where}: column {header!r} of {path} ({what}) says its unit is "
+                f"{said!r} in the header, but the map declares {unit!r}; correct the "
+                f"map's unit (or the header if it is wrong)"
+            )
 
 
 def _kept_rows(table: _Table, cmap: ChannelMap) -> np.ndarray:
