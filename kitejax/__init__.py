@@ -224,6 +224,7 @@ from .identify._validate import (
     write_validation,
 )
 from .logs._map_template import MapTemplate, map_template, write_map_template
+from .logs._sanity import LogWarning, check_log
 
 # the scenario (initial state, controls, end time) a system file describes
 # isort: split

@@ -185,12 +185,7 @@ def map_template_command(args: argparse.Namespace) -> int:
     )
     for line in tmpl.notes():
         print(f"  {line}")
-    if tmpl.todos:
-        print(
-            f"edit the {tmpl.todos} TODO(s) in {path}, then: kitejax fit {args.csv} ..."
-        )
-    else:
-        print("every guess is confident: the map loads as written (check it anyway)")
+    print(tmpl.summary(path))
     return 0
 
 

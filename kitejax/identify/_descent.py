@@ -130,7 +130,8 @@ def _record_span(system, log, changes, t0, t1) -> tuple[float, float]:
             if low.size:
                 t1 = min(t1, float(t[low[0]]))
     if not t1 > t0:
-        raise ValueError(f"empty record span: t0 = {t0}, t1 = {t1}")
+        raise ValueError(f"empty record span: t0 = {t0}, t1 = {t1} (check the time "
+                         f"unit of the log: [time] unit in its channel map)")  # fmt: skip
     return float(t0), float(t1)
 
 

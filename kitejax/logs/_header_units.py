@@ -169,6 +169,8 @@ def header_unit(name: str, family: str) -> str | None:
     if u is not None:
         return u
     toks = name_tokens(_BRACKET.sub(" ", name))
+    while len(toks) > 1 and toks[-1] in _DATUMS:  # "alt_ft_msl"
+        toks = toks[:-1]
     words = UNIT_WORDS.get(family, {})
     if len(toks) == 1:
         t = toks[0]

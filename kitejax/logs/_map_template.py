@@ -34,69 +34,14 @@ from collections.abc import Sequence
 import numpy as np
 
 from .._atomic import atomic_write_text
-from ._channel_map import UNITS
+from ._header_units import UNIT_WORDS, header_datum, header_unit
+from ._units import UNITS
 
 __all__ = ["MapTemplate", "map_template", "write_map_template"]
 
 _SAMPLE_ROWS = 5000
 
-# Unit words in column names -> kitejax unit, per quantity family.
-_UNIT_WORDS: dict[str, dict[str, str]] = {
-    "time": {
-        "s": "s",
-        "sec": "s",
-        "secs": "s",
-        "seconds": "s",
-        "ms": "ms",
-        "msec": "ms",
-        "millis": "ms",
-        "milliseconds": "ms",
-        "us": "us",
-        "usec": "us",
-        "micros": "us",
-        "microseconds": "us",
-        "min": "min",
-    },
-    "length": {"m": "m", "km": "km", "cm": "cm", "mm": "mm", "ft": "ft", "feet": "ft"},
-    "speed": {
-        "ms": "m/s",
-        "mps": "m/s",
-        "kmh": "km/h",
-        "kph": "km/h",
-        "fps": "ft/s",
-        "kn": "kn",
-        "kt": "kn",
-        "kts": "kn",
-        "knots": "kn",
-        "mph": "mph",
-    },
-    "acceleration": {
-        "mss": "m/s^2",
-        "ms2": "m/s^2",
-        "mps2": "m/s^2",
-        "g": "g",
-        "fss": "ft/s^2",
-    },
-    "angle": {"deg": "deg", "degrees": "deg", "rad": "rad", "radians": "rad"},
-    "angular_rate": {
-        "dps": "deg/s",
-        "degs": "deg/s",
-        "degps": "deg/s",
-        "rads": "rad/s",
-        "radps": "rad/s",
-        "rps": "rad/s",
-        "rpm": "rpm",
-    },
-    "pressure": {
-        "pa": "Pa",
-        "hpa": "hPa",
-        "kpa": "kPa",
-        "mbar": "mbar",
-        "bar": "bar",
-        "psi": "psi",
-    },
-    "force": {"n": "N", "kn": "kN", "kg": "kg", "kgf": "kgf", "lbf": "lbf", "lb": "lb"},
-}
+_UNIT_WORDS = UNIT_WORDS
 _FAMILY = {
     "position_ned": "length",
     "velocity_ned": "speed",
@@ -171,6 +116,26 @@ class MapTemplate:
             out.append(f"not mapped: {', '.join(self.unmapped)}")
         return out
 
+    def summary(self, path: str) -> str:
+        """The closing line for the command line: what is left to fill in or check
+        (it agrees with the TODO and GUESS marks in the map)."""
+        check = f"check its {len(self.guesses)} GUESS line(s)" if self.guesses else ""
+        if self.todos:
+            return (
+                f"edit the {self.todos} TODO(s) in {path}"
+                + (f" and {check}" if check else "")
+                + ", then fit with it"
+            )
+        if self.guesses:
+            return (
+                f"{path} loads as written, but {check} (listed above) before "
+                f"fitting with it"
+            )
+        return (
+            f"every value in {path} comes from the column names: it loads as written "
+            "(check it anyway)"
+        )
+
 
 # ----------------------------------------------------------------------------------------
 # Reading the header and a sample
@@ -178,7 +143,7 @@ class MapTemplate:
 
 
 def _read_sample(path: str, delimiter: str | None, comment: str = "#"):
-    with open(path, newline="") as f:
+    with open(path, encoding="utf-8-sig", newline="") as f:  # BOM accepted
         head = []
         for line in f:
             if line.strip():
@@ -204,32 +169,20 @@ def _read_sample(path: str, delimiter: str | None, comment: str = "#"):
     names = [c.strip() for c in next(csv.reader([header], delimiter=delimiter))]
     data = np.full((len(rows), len(names)), np.nan)
     parsed = np.zeros(len(names), bool)  # some cell is a number (NaN included)
+    text = np.zeros(len(names), bool)  # some non-empty cell is not a number
     for i, row in enumerate(csv.reader(io.StringIO("".join(rows)), delimiter=delimiter)):
         for j, cell in enumerate(row[: len(names)]):
             try:
                 data[i, j] = float(cell)
                 parsed[j] = True
             except ValueError:
-                pass
-    return names, data, parsed, delimiter
+                text[j] |= bool(cell.strip())
+    return names, data, (parsed, text), delimiter
 
 
 def _tokens(name: str) -> list[str]:
     s = re.sub(r"([a-z])([A-Z])", r"\1_\2", name)
     return [t for t in re.split(r"[^a-z0-9]+", s.lower()) if t]
-
-
-def _bracket_unit(name: str) -> str | None:
-    m = re.search(r"[\[(]([^\])]+)[\])]", name)
-    if not m:
-        return None
-    u = m.group(1).strip().replace("²", "^2").replace("s2", "s^2")
-    aliases = {"m/s/s": "m/s^2", "degrees": "deg", "dps": "deg/s", "sec": "s"}
-    u = aliases.get(u, u)
-    for k in UNITS:
-        if k.lower() == u.lower():
-            return k
-    return None
 
 
 def _strip(name: str) -> list[str]:
@@ -238,18 +191,16 @@ def _strip(name: str) -> list[str]:
 
 
 def _unit_from_name(name: str, family: str) -> str | None:
-    u = _bracket_unit(name)
-    if u is not None and UNITS[u][0] == family:
+    """A unit the header states ([`header_unit`][]: `(m)`, `(Ft-AGL)`, `_ms`), else a
+    unit word after the first token (`baro_ft_raw`)."""
+    u = header_unit(name, family)
+    if u is not None:
         return u
-    toks = _strip(name)
     words = _UNIT_WORDS.get(family, {})
-    cand = toks if family == "time" else toks[1:]
-    for t in reversed(cand):
-        if t in words:
+    for t in reversed(_strip(name)[1:]):
+        if t in words and t not in ("s", "n", "g", "m"):  # too common as words
             return words[t]
-    # "deg_s", "m_s2", "rad_s"
-    joined = "".join(toks[-2:]) if len(toks) >= 3 else ""
-    return words.get(joined)
+    return None
 
 
 # ----------------------------------------------------------------------------------------
@@ -267,6 +218,7 @@ class _Chan:
     unit_note: str
     frame: str | None = None
     hold: bool = False
+    datum: tuple[str, str] | None = None  # (datum, why)
 
 
 def _split_axis(toks: list[str]) -> tuple[list[str], str | None]:
@@ -346,11 +298,13 @@ def _units(names, data, cols, kind, fixed=None):
 
 
 class _Guesser:
-    def __init__(self, names, data, parsed):
+    def __init__(self, names, data, cells):
+        parsed, text = cells
         self.names, self.data = names, data
         self.toks = [_strip(n) for n in names]
         self.numeric = [bool(np.any(np.isfinite(data[:, j]))) for j in range(len(names))]
         self.parsed = [bool(x) for x in parsed]
+        self.text = [bool(x) for x in text]
         self.used: set[int] = set()
         self.chans: list[_Chan] = []
         self.meta: dict = {}
@@ -380,21 +334,26 @@ class _Guesser:
                 u = _unit_from_name(self.names[j], "time")
                 if u is not None:
                     return j, u, "from the name (confident)"
-                v = self.data[:, j]
-                dt = np.diff(v[np.isfinite(v)])
-                dt = dt[dt > 0]
-                if (
-                    dt.size
-                    and np.median(dt) >= 1.0
-                    and np.all(v[np.isfinite(v)] % 1 == 0)
-                ):
-                    return (
-                        j,
-                        "ms",
-                        (f"GUESS from integer stamps {np.median(dt):g} apart: check"),
-                    )
-                return j, "s", "GUESS (seconds): check"
+                u, why = _time_unit_from_data(self.data[:, j], self._heights())
+                return j, u, f"GUESS from the data ({why}): check"
         return None, "s", "TODO: no time column recognised"
+
+    def _heights(self) -> list[np.ndarray]:
+        """The columns that look like heights (m, or the unit their names give)."""
+        out = []
+        for j, t in enumerate(self.toks):
+            if self.numeric[j] and set(t) & _HEIGHT_WORDS:
+                u = _unit_from_name(self.names[j], "length") or "m"
+                out.append(self.data[:, j] * UNITS[u][1])
+        return out
+
+    def phases(self) -> int | None:
+        """A text column of flight phases (`state_name`, `flight_phase`, `mode`)."""
+        for j, t in enumerate(self.toks):
+            if self.text[j] and set(t) & _PHASE_WORDS:
+                self.used.add(j)
+                return j
+        return None
 
     def lla(self):
         lat = [j for j, t in enumerate(self.toks) if t and t[-1] in ("lat", "latitude")]
@@ -426,15 +385,21 @@ class _Guesser:
                 i = int(np.flatnonzero(ok)[0])
                 self.meta["origin_lla"] = [float(x) for x in self.data[i, [a, b, c]]]
             name = "_".join(prefix + ["gnss"]) if prefix else "gnss"
-            alt_unit = _unit_from_name(self.names[c], "length") or "m"
+            alt_unit = _unit_from_name(self.names[c], "length")
             ch = self.add(
                 name,
                 "position_ned",
                 [a, b, c],
                 "latitude/longitude/altitude",
-                fixed=["deg", "deg", alt_unit],
+                fixed=["deg", "deg", alt_unit or "m"],
                 frame="lla",
             )
+            if alt_unit is None:
+                ch.unit_note = (
+                    "GUESS units: deg, deg and the altitude in m (no unit in the "
+                    "name): check"
+                )
+            self.meta["gnss_alt"] = self.data[:, c] * UNITS[alt_unit or "m"][1]
             col = self.data[:, a]
             col = col[np.isfinite(col)]
             if col.size > 10 and np.mean(col[1:] == col[:-1]) > 0.5:
@@ -471,13 +436,7 @@ class _Guesser:
         elif b & _ACC and label in ("ned", "north_east_down"):
             self.add(nm("accel"), "acceleration_ned", cols, "NED acceleration")
         elif b & _ACC:
-            self.add(
-                nm("accel"),
-                "specific_force",
-                cols,
-                'accelerometer, sensor axes (GUESS: use kind = "acceleration_ned" '
-                "if the logger gives the kinematic acceleration in NED)",
-            )
+            self.accelerometer(nm("accel"), cols)
         elif b & _VEL or b & _POS:
             kind = "velocity_ned" if b & _VEL else "position_ned"
             frame = "enu" if label in ("enu", "east_north_up") else "ned"
@@ -489,6 +448,24 @@ class _Guesser:
                 f"{'velocity' if b & _VEL else 'position'}, frame {frame}"
                 + ("" if sure else " (GUESS: x, y, z read as N, E, D: check)"),
                 frame=frame,
+            )
+
+    def accelerometer(self, name, cols):
+        """Specific force (an accelerometer: |f| = g where steady), unless the
+        steady magnitude is far below g: then the kinematic acceleration."""
+        ch = self.add(
+            name,
+            "specific_force",
+            cols,
+            'accelerometer, sensor axes (GUESS: use kind = "acceleration_ned" if the '
+            "logger gives the kinematic acceleration in NED)",
+        )
+        level = _steady_level(self.data[:, cols]) * UNITS.get(ch.units[0], ("", 1.0))[1]
+        if level < 0.5 * UNITS["g"][1] and level > 0.0:
+            ch.kind, ch.frame = "acceleration_ned", "ned"
+            ch.why = (
+                f"kinematic acceleration (GUESS: |a| = {level:.3g} m/s^2 where steady, "
+                "not g as an accelerometer reads; frame ned: check)"
             )
 
     def quaternion(self):
@@ -534,16 +511,116 @@ class _Guesser:
                 )
             elif s & {"reel", "reelout", "reeling"} and s & {"speed", "velocity", "v"}:
                 self.add("_".join(t), "reel_speed", [j], "reel-out speed")
-            elif s & {"baro", "alt", "altitude", "height"} and not s & _TIME_WORDS - {
-                "s"
-            }:
-                self.add(
-                    "_".join(t),
-                    "altitude",
-                    [j],
-                    "barometric altitude above the ground (GUESS: if it is above "
-                    'MSL, set datum = "msl" and [log] ground_altitude_msl)',
-                )
+            elif s & _HEIGHT_WORDS and not s & _TIME_WORDS - {"s"}:
+                ch = self.add("_".join(t), "altitude", [j], "barometric altitude")
+                ch.datum = self.datum(j, ch.units[0])
+
+    def datum(self, j: int, unit: str) -> tuple[str, str]:
+        """`(datum, why)` of an altitude column: from the name (AGL/MSL), else from
+        the data (near the GNSS altitude or the ISA height of the pressure, or at
+        rest high above 0 where the record starts: MSL)."""
+        said = header_datum(self.names[j])
+        if said is not None:
+            return said, f"{'AGL' if said == 'ground' else 'MSL'} in the name (confident)"
+        factor = UNITS[unit][1] if unit in UNITS else 1.0
+        h = self.data[:, j] * factor
+        why = _msl_evidence(h, self.meta.get("gnss_alt"), self._pressure_pa())
+        if why is None:
+            return "ground", (
+                'GUESS: above the ground; if it is above MSL, set datum = "msl" and '
+                "[log] ground_altitude_msl"
+            )
+        first = h[np.isfinite(h)]
+        if _rests(first[:20]):
+            self.meta.setdefault("ground_altitude_msl", float(np.median(first[:20])))
+        else:
+            self.meta.setdefault("ground_altitude_msl", None)
+        return "msl", f"GUESS: above MSL ({why})"
+
+    def _pressure_pa(self) -> np.ndarray | None:
+        for c in self.chans:
+            if c.kind == "pressure" and c.units[0] in UNITS:
+                return self.data[:, c.cols[0]] * UNITS[c.units[0]][1]
+        return None
+
+
+_HEIGHT_WORDS = {"baro", "alt", "altitude", "height"}
+_PHASE_WORDS = {"state", "phase", "mode", "stage"}
+
+
+def _steady_level(v: np.ndarray) -> float:
+    """Median magnitude of the quietest quarter of 10-row stretches (0 if too few)."""
+    m = np.linalg.norm(v[np.all(np.isfinite(v), axis=1)], axis=1)
+    k = m.size // 10
+    if k < 5:
+        return 0.0
+    chunks = m[: k * 10].reshape(k, 10)
+    sd = chunks.std(axis=1)
+    return float(np.median(chunks.mean(axis=1)[sd <= np.quantile(sd, 0.25)]))
+
+
+def _rests(h: np.ndarray) -> bool:
+    """The first samples of a height stay within 3 m (on the ground)."""
+    return h.size >= 5 and bool(np.ptp(h) <= 3.0)
+
+
+def _msl_evidence(h, gnss_alt, pressure_pa) -> str | None:
+    """Why a height column is above MSL, or None: in the first rows it is within
+    100 m of the GNSS altitude or 300 m of the ISA height of the pressure while those
+    are well above 0, or it starts at rest more than 150 m above 0."""
+    for ref, tol, what in ((gnss_alt, 100.0, "the GNSS altitude"),
+                           (None if pressure_pa is None else _isa(pressure_pa), 300.0,
+                            "the ISA height of the pressure")):  # fmt: skip
+        if ref is None:
+            continue
+        ok = np.flatnonzero(np.isfinite(h) & np.isfinite(ref))[:20]  # first rows
+        if ok.size >= 5 and np.median(np.abs(ref[ok])) > 2 * tol:
+            gap = float(np.median(np.abs(h[ok] - ref[ok])))
+            return f"within {gap:.3g} m of {what}" if gap < tol else None
+    first = h[np.isfinite(h)][:20]
+    if _rests(first) and abs(float(np.median(first))) > 150.0:
+        return f"the record starts at rest at {float(np.median(first)):.5g} m"
+    return None
+
+
+def _isa(p: np.ndarray) -> np.ndarray:
+    return 44330.77 * (1.0 - (np.clip(p, 1.0, None) / 101325.0) ** 0.190263)
+
+
+def _time_unit_from_data(v: np.ndarray, heights: list[np.ndarray]) -> tuple[str, str]:
+    """`(unit, why)` of a time column from its stamps: the unit whose median step is
+    a plausible sample interval (1e-4 to 10 s, the nearest 0.05 s) and that gives
+    no height a rate of change beyond 1000 m/s."""
+    traw = v
+    v = v[np.isfinite(v)]
+    dt = np.diff(v)
+    if not np.any(dt > 0):
+        return "s", "seconds; no increasing stamps in the first rows"
+    step = float(np.median(dt[dt > 0]))
+    fits = []
+    for u in ("s", "ms", "us"):
+        f = UNITS[u][1]
+        if not 1.0e-4 <= step * f <= 10.0:
+            continue
+        if any(_max_rate(traw, h, f) > 1000.0 for h in heights):
+            continue
+        fits.append((abs(math.log(step * f / 0.05)), u))
+    if not fits:
+        return "s", f"median step {step:g}: no unit gives a plausible interval"
+    u = min(fits)[1]
+    why = f"median step {step:g} -> {step * UNITS[u][1]:g} s"
+    return u, why + (", heights change plausibly" if heights else "")
+
+
+def _max_rate(t: np.ndarray, h: np.ndarray, factor: float) -> float:
+    """95th percentile of |dh/dt| (m/s) with stamps `t` in a unit of `factor` s."""
+    ok = np.isfinite(h) & np.isfinite(t)
+    if ok.sum() < 5:
+        return 0.0
+    dt = np.diff(t[ok]) * factor
+    dh = np.abs(np.diff(h[ok]))
+    good = dt > 0
+    return float(np.percentile(dh[good] / dt[good], 95)) if good.any() else 0.0
 
 
 def _toml_list(xs: Sequence) -> str:
@@ -572,25 +649,31 @@ def map_template(
     g.vectors()
     g.quaternion()
     g.scalars()
+    phase_col = g.phases()
     dup = epoch = False
     if tcol is not None:
         tv = data[:, tcol]
         tv = tv[np.isfinite(tv)]
         dup = bool(np.any(np.diff(tv) == 0))
         epoch = bool(tv.size and tv[0] * UNITS[tunit][1] > 1.0e8)
+    g.meta["phases"] = phase_col
     return _render(path, names, delim, g, tcol, (tunit, tnote), dup, epoch)
 
 
 def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
     tunit, tnote = tu
     L = _header_lines(path, delim, g) + _time_lines(g, tcol, tunit, tnote, dup, epoch)
-    guesses = [] if "GUESS" not in tnote else [f"time unit {tunit}"]
-    todos = int(tcol is None)
+    if g.meta.get("phases") is not None:
+        L += [
+            "[phases]",
+            f'column = "{g.ref(g.meta["phases"])}"   # flight phases: a text column '
+            "named like a state (from the name)",
+            "",
+        ]
+    todos = int(tcol is None) + int("TODO" in g.meta.get("ground_line", ""))
     for c in g.chans:
         L += _channel_lines(c, g)
         todos += sum(u == "TODO" for u in c.units)
-        if "GUESS" in c.unit_note or "GUESS" in c.why:
-            guesses.append(f"{c.name}: {c.kind} in {', '.join(sorted(set(c.units)))}")
     if not g.chans:
         L += [
             "# TODO: no channel recognised; describe at least one",
@@ -603,6 +686,7 @@ def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
         todos += 1
     unmapped = [g.ref(j) for j in range(len(names)) if j not in g.used]
     L += _unmapped_lines(unmapped)
+    guesses = _guess_lines(L)
     return MapTemplate(
         text="\n".join(L) + "\n",
         columns=list(names),
@@ -611,6 +695,23 @@ def _render(path, names, delim, g, tcol, tu, dup, epoch) -> MapTemplate:
         unmapped=unmapped,
         guesses=guesses,
     )
+
+
+def _guess_lines(lines: list[str]) -> list[str]:
+    """One entry per line of the map marked GUESS: `line N [table]: text`."""
+    out, table = [], None
+    for n, line in enumerate(lines, 1):
+        if table is None and not line.startswith("["):
+            continue  # the comment header explains the marks
+        if line.startswith("[") and not line.startswith("[["):
+            table = line.split("]")[0] + "]"
+        elif line.startswith("# [channels."):
+            continue
+        if "GUESS" in line:
+            nxt = next((x for x in lines[n:] if x.startswith("[")), "")
+            where = nxt if line.startswith("#") and nxt.startswith("[channels") else table
+            out.append(f"line {n} {where}: {line.lstrip('# ').strip()}")
+    return out
 
 
 def _header_lines(path, delim, g) -> list[str]:
@@ -630,14 +731,23 @@ def _header_lines(path, delim, g) -> list[str]:
         'comment = "#"',
         "",
     ]
+    log = []
     if "origin_lla" in g.meta:
-        L += [
-            "[log]",
+        log += [
             f"origin_lla = {_toml_list(g.meta['origin_lla'])}   # GUESS: the first "
-            "fix; NED origin of the lla frame",
-            "",
+            "fix; NED origin of the lla frame"
         ]
-    return L
+    if "ground_altitude_msl" in g.meta:
+        h = g.meta["ground_altitude_msl"]
+        g.meta["ground_line"] = (
+            f"ground_altitude_msl = {h!r}   # m; GUESS: the MSL altitude where the "
+            "record starts at rest (the ground)"
+            if h is not None
+            else 'ground_altitude_msl = "TODO"   # TODO: the ground\'s altitude above '
+            "MSL (m)"
+        )
+        log.append(g.meta["ground_line"])
+    return L + (["[log]", *log, ""] if log else [])
 
 
 def _time_lines(g, tcol, tunit, tnote, dup, epoch) -> list[str]:
@@ -663,6 +773,8 @@ def _channel_lines(c, g) -> list[str]:
     L += [f'kind = "{c.kind}"']
     if c.frame is not None:
         L += [f'frame = "{c.frame}"']
+    if c.datum is not None:
+        L += [f'datum = "{c.datum[0]}"   # {c.datum[1]}']
     L += [
         f"columns = {_toml_list([g.ref(j) for j in c.cols])}",
         f"units = {_toml_list(c.units)}",

@@ -176,7 +176,7 @@ def _unit_of(ch: Channel, ctx: _Context, i: int = 0) -> str | None:
 def _unit_hint(ratio: float, family: str, declared: str | None) -> str:
     """' is its unit X?' for the unit of `family` that would turn a value `ratio`
     times too large (declared unit) into the expected one; '' if none fits."""
-    if declared is None or declared not in UNITS:
+    if declared is None or declared not in UNITS or not ratio > 0:
         return ""
     f0 = UNITS[declared][1]
     best = None
@@ -287,6 +287,8 @@ def _specific_force_findings(ch: Channel, ctx: _Context) -> list[str]:
     if _SF_RATIO[0] <= ratio <= _SF_RATIO[1]:
         return []
     hint = _unit_hint(ratio, "acceleration", _unit_of(ch, ctx))
+    if ratio < 0.05:
+        hint = "; is the sensor logging (a column frozen at 0)?"
     return [
         f"{ctx.at(ch.name)}: accelerometer {ch.name!r} reads |f| = {level:.3g} m/s^2 "
         f"where it is steady, {ratio:.3g} g (at rest, in steady descent or steady "
@@ -458,7 +460,7 @@ def _altitude_pressure_findings(alt: Channel, p: Channel, ctx: _Context) -> list
 
 def _altitude_gnss_findings(alt: Channel, pos: Channel, ctx: _Context) -> list[str]:
     """`altitude-gnss`: height changes 1:1 with the GNSS height -D; for an `lla`
-    GNSS, height ~ -D + origin height - ground altitude."""
+    GNSS and a known ground altitude G, height ~ -D + origin height - G."""
     ta, a = _present(alt)
     tp, r = _present(pos, [2])
     if ta.size < 10 or tp.size < 10:
@@ -474,11 +476,11 @@ def _altitude_gnss_findings(alt: Channel, pos: Channel, ctx: _Context) -> list[s
             f"{where}: altitude {alt.name!r} changes {k:.3g} times as much as the "
             f"GNSS height of {pos.name!r} (expected 1){hint}"
         ]
-    if ctx.frames.get(pos.name) != "lla" or "origin_lla" not in ctx.meta:
+    g = ctx.meta.get("ground_altitude_msl")
+    if ctx.frames.get(pos.name) != "lla" or "origin_lla" not in ctx.meta or g is None:
         return []
     h0 = float(ctx.meta["origin_lla"][2])
-    g = ctx.meta.get("ground_altitude_msl", h0)
-    level = float(np.median(h - up)) - (h0 - g)
+    level = c - (h0 - g)  # at the ground (up = 0)
     if abs(level) <= _GNSS_LEVEL_M:
         return []
     return [

@@ -6,6 +6,7 @@ reference)."""
 import math
 import os
 import pathlib
+import warnings
 
 import numpy as np
 import pytest
@@ -50,7 +51,7 @@ def test_confident_names_load_as_written(tmp_path):
             "time_ms": T * 1000,
             "lat": s["lat"],
             "lon": s["lon"],
-            "alt": s["alt"],
+            "alt": s["alt"] + 600.0,  # GNSS: above MSL, the ground at 600 m
             "gyro_x_dps": s["rate"][:, 0] * deg,
             "gyro_y_dps": s["rate"][:, 1] * deg,
             "gyro_z_dps": s["rate"][:, 2] * deg,
@@ -111,10 +112,17 @@ def test_units_guessed_from_the_data(tmp_path):
     )
     tmpl = map_template(csv)
     assert tmpl.todos == 0
-    g = " ".join(tmpl.guesses)
-    for what in ("time unit s", "angular_rate in deg/s", "specific_force in g"):
+    g = "\n".join(tmpl.guesses)
+    for what in ('[time]: unit = "s"', "[channels.gyro]: GUESS units", "|value| up to",
+                 "[channels.accel]: GUESS units", "[channels.pressure]: GUESS units",
+                 "[channels.attitude]: GUESS units"):  # fmt: skip
         assert what in g, (what, g)
-    assert "pressure in hPa" in g and "euler321 in deg" in g
+    text = tmpl.text
+    assert (
+        'units = ["deg/s", "deg/s", "deg/s"]' in text
+        and 'units = ["g", "g", "g"]' in text
+    )
+    assert 'units = ["hPa"]' in text and 'units = ["deg", "deg", "deg"]' in text
     out = tmp_path / "m.toml"
     out.write_text(tmpl.text)
     log = load_log(csv, out)
@@ -162,19 +170,38 @@ def test_real_logs_round_trip(shared_data, tmp_path):
     tm = shared_data / "rocketpy-prometheus-2022"
     tm_csv = next(iter(sorted(tm.glob("*TeleMega.csv"))))
     kp_csv = shared_data / "kitepower-2019-10-08" / "20191008_0001.csv"
+    logs = {}
     for csv in (tm_csv, kp_csv):
         out = tmp_path / (csv.stem + ".map.toml")
         _, tmpl = write_map_template(csv, out)
         assert tmpl.todos == 0, csv
-        log = load_log(csv, out)  # as written
-        assert len(log) >= 5
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            logs[csv] = load_log(csv, out)  # as written
+        assert len(logs[csv]) >= 5
+        # True alarms only: the TeleMega export's IMU columns are frozen at 0; the
+        # Kitepower ground station's GNSS stands still while the kite flies.
+        found = [str(w.message) for w in caught]
+        if csv == tm_csv:
+            assert len(found) == 1 and "accelerometer 'accel' reads |f| = 0" in found[0]
+        else:
+            assert len(found) == 2, found
+            assert all("'ground_pos_gnss' changes -0.007" in m for m in found), found
+    # The barometric altitude above MSL is recognised as such (GNSS altitude beside
+    # it), the height above the pad as above the ground, the state as the phases.
+    text = (tmp_path / (tm_csv.stem + ".map.toml")).read_text()
+    assert 'datum = "msl"   # GUESS: above MSL (within 64.2 m of the GNSS' in text
+    assert "ground_altitude_msl = 1329.755" in text
+    assert '[phases]\ncolumn = "state_name"' in text
     # The guessed channels agree with the hand-written presets where they overlap.
-    ours = load_log(tm_csv, tmp_path / (tm_csv.stem + ".map.toml"))
+    ours = logs[tm_csv]
     ref = telemega_log(tm_csv)
     np.testing.assert_array_equal(ours["pressure"].t, ref["pressure"].t)
     np.testing.assert_allclose(ours["pressure"].values, ref["pressure"].values)
     np.testing.assert_allclose(ours["height"].values, ref["height"].values)
-    ours = load_log(kp_csv, tmp_path / (kp_csv.stem + ".map.toml"))
+    # MSL altitude - the pad's MSL altitude = the logger's own height above the pad
+    np.testing.assert_allclose(ours["altitude"].values, ref["height"].values, atol=1.5)
+    ours = logs[kp_csv]
     ref = kitepower_log(kp_csv)
     np.testing.assert_allclose(ours["kite_1_gyro"].t, ref["angular_rate"].t)
     np.testing.assert_allclose(ours["kite_1_gyro"].values, ref["angular_rate"].values)
