@@ -19,11 +19,11 @@ from ._log_presets import telemega_log as telemega_log
 from ._log_presets import telemega_map_text as telemega_map_text
 from ._log_presets import write_preset_map as write_preset_map
 
-# -- plausibility of units and timing --
-from ._sanity import LogWarning as LogWarning
-from ._sanity import check_log as check_log
-
 # -- channel-map starter (practice) --
 from ._map_template import MapTemplate as MapTemplate
 from ._map_template import map_template as map_template
 from ._map_template import write_map_template as write_map_template
+
+# -- plausibility of units and timing --
+from ._sanity import LogWarning as LogWarning
+from ._sanity import check_log as check_log
