@@ -75,6 +75,7 @@ _GNSS_LEVEL_M = 150.0
 _PRESSURE_LEVEL_M = 400.0  # weather moves the ISA level by up to ~300 m
 _REST_M = 150.0
 _FREE_FALL_G = 1.8
+_APEX_G = (0.4, 1.8)  # -h''/g at a ballistic apogee
 _V_MAX = 1500.0  # m/s: beyond any parachute, kite or amateur-rocket flight
 _LLA_KM = 100.0
 _PV_RATIO = (0.7, 1.4)
@@ -263,7 +264,8 @@ def _interval_findings(ch: Channel, ctx: _Context) -> list[str]:
     )
     return [
         f"{ctx.at(ch.name)}: median sample interval of {ch.name!r} is {dt:.3g} s with "
-        f"time unit {unit!r} (a {ch.kind} sensor logs every {lo:g} to {hi:g} s); {hint}"
+        f"time unit {unit!r} (a {ch.kind!r} channel samples every {lo:g} to {hi:g} s); "
+        f"{hint}"
     ]
 
 
@@ -329,11 +331,20 @@ def _smoothed_rates(t: np.ndarray, h: np.ndarray):
 
 
 def _free_fall_findings(ch: Channel, ctx: _Context) -> list[str]:
-    """`free-fall`: over any 4 s that end descending (and do not start climbing
-    fast), the descent speed grows by at most ~g per second."""
+    """`free-fall`: at a ballistic apogee the height curves down at ~1 g; over any
+    4 s that end descending (and do not start climbing fast), the descent speed
+    grows by at most ~g per second."""
     t, v = _present(ch)
     if t.size < 20:
         return []
+    apex = _apogee_curvature(t, v[:, 0])
+    if apex is not None and not _APEX_G[0] <= apex[0] <= _APEX_G[1]:
+        hint = _unit_hint(apex[0], "length", _unit_of(ch, ctx))
+        return [
+            f"{ctx.at(ch.name)}: altitude {ch.name!r} curves over its apogee at "
+            f"t = {apex[1]:.5g} s with {apex[0]:.2g} g (a coasting body turns over "
+            f"at 1 g){hint}"
+        ]
     rates = _smoothed_rates(t, v[:, 0])
     if rates is None:
         return []
@@ -353,6 +364,24 @@ def _free_fall_findings(ch: Channel, ctx: _Context) -> list[str]:
         f"of {a[i]:.2g} g around t = {0.5 * (tv[i] + tv[m + i]):.4g} s (reaching "
         f"{down1[i]:.3g} m/s); nothing unpowered falls faster than 1 g{hint}"
     ]
+
+
+def _apogee_curvature(t: np.ndarray, h: np.ndarray) -> tuple[float, float] | None:
+    """`(-h'' / g, t_apogee)` of a parabola fitted over [-3, +0.5] s about the
+    highest point, for a ballistic apogee: a rise of >= 20 m in the 3 s before it and
+    a descent of >= 50 m after it; else None."""
+    i = int(np.argmax(h))
+    ta = float(t[i])
+    before = (t >= ta - 3.0) & (t <= ta - 2.5)
+    if t[0] > ta - 3.0 or t[-1] < ta + 0.5 or not np.any(before):
+        return None
+    if h[i] - float(np.median(h[before])) < 20.0 or h[i] - np.min(h[i:]) < 50.0:
+        return None
+    sel = (t >= ta - 3.0) & (t <= ta + 0.5)
+    if sel.sum() < 10:
+        return None
+    c = np.polyfit(t[sel] - ta, h[sel], 2)[0]
+    return -2.0 * float(c) / _G0, ta
 
 
 def _rest_findings(ch: Channel, ctx: _Context) -> list[str]:
