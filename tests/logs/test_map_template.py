@@ -208,3 +208,103 @@ def test_real_logs_round_trip(shared_data, tmp_path):
     np.testing.assert_allclose(
         ours["kite_1_attitude"].values, ref["attitude"].values, atol=1e-12
     )
+
+
+# -- units, datums and phases from headers and data; a summary that agrees with the
+# -- GUESS marks
+
+
+def _body(lines: str) -> str:
+    """The map without its explanatory comment header."""
+    return lines[lines.index("[csv]") :]
+
+
+def _rows(path, header, cols, bom=False):
+    text = ",".join(header) + "\n"
+    text += "".join(
+        ",".join(str(c) for c in row) + "\n" for row in zip(*cols, strict=True)
+    )
+    pathlib.Path(path).write_text(("\ufeff" if bom else "") + text, encoding="utf-8")
+    return path
+
+
+def test_units_and_datum_from_the_header(tmp_path):
+    t = np.arange(300) * 0.05
+    h = np.maximum(0.0, 800.0 - 6.0 * t)  # m above the ground
+    csv = _rows(tmp_path / "alt.csv", ["Time (s)", "Altitude (Ft-AGL)"],
+                [t.round(3), (h / 0.3048).round(2)])  # fmt: skip
+    path, tmpl = write_map_template(csv)
+    text = pathlib.Path(path).read_text()
+    assert 'units = ["ft"]' in text and 'unit = "s"   # from the name' in text
+    assert 'datum = "ground"   # AGL in the name (confident)' in text
+    log = load_log(csv, path)
+    np.testing.assert_allclose(log["altitude"].values[:, 0], h, atol=0.01)
+
+
+def test_integer_seconds_are_read_as_seconds_by_the_heights(tmp_path):
+    # a 1 Hz altimeter: integer stamps 1 apart; in ms it would fall at 7000 m/s
+    t = np.arange(250)
+    h = 2000.0 - 7.0 * t
+    csv = _rows(tmp_path / "a.csv", ["t", "alt"], [t, h])
+    tmpl = map_template(csv)
+    assert 'unit = "s"   # GUESS from the data (median step 1 -> 1 s' in tmpl.text
+    assert any(g.startswith("line ") and '[time]: unit = "s"' in g for g in tmpl.guesses)
+    # a millisecond counter at 100 Hz: integer stamps 10 apart
+    csv = _rows(tmp_path / "b.csv", ["t", "alt"], [10 * t, 2000.0 - 0.07 * t])
+    assert 'unit = "ms"   # GUESS from the data (median step 10 -> 0.01 s' in (
+        map_template(csv).text
+    )
+
+
+def test_a_height_above_msl_is_recognised_from_the_data(tmp_path):
+    # the record starts at rest 1500 m above MSL (on the ground), then climbs
+    t = np.arange(400) * 0.05
+    h = np.where(t < 5.0, 0.0, 0.5 * 9.0 * (t - 5.0) ** 2)
+    csv = _rows(tmp_path / "r.csv", ["time", "baro_alt"], [t.round(3), 1500.0 + h])
+    path, tmpl = write_map_template(csv)
+    text = pathlib.Path(path).read_text()
+    assert 'datum = "msl"   # GUESS: above MSL (the record starts at rest at 1500' in text
+    assert "ground_altitude_msl = 1500.0   # m; GUESS" in text
+    log = load_log(csv, path)
+    np.testing.assert_allclose(log["baro_alt"].values[:, 0], h, atol=1e-9)
+
+
+def test_a_state_column_gives_the_phases(tmp_path):
+    t = np.arange(100) * 0.1
+    state = np.where(t < 3.0, "boost", np.where(t < 6.0, "drogue", "main"))
+    csv = _rows(tmp_path / "s.csv", ["time", "state", "height"],
+                [t.round(2), state, (1000 - 5 * t).round(2)])  # fmt: skip
+    path, tmpl = write_map_template(csv)
+    assert '[phases]\ncolumn = "state"' in tmpl.text
+    log = load_log(csv, path)
+    assert log.meta["phases"] == [["boost", 0.0], ["drogue", 3.0], ["main", 6.0]]
+
+
+def test_the_summary_agrees_with_the_guess_marks(tmp_path):
+    t = np.arange(200) * 0.01
+    sure = _rows(tmp_path / "sure.csv",
+                 ["time_ms", "gyro_x_dps", "gyro_y_dps", "gyro_z_dps", "height (m AGL)"],
+                 [(1000 * t).round(3), 0 * t, 0 * t, 0 * t, 100 - t])  # fmt: skip
+    unsure = _rows(tmp_path / "unsure.csv", ["t", "alt", "gx", "gy", "gz"],
+                   [t, 100 - t, 0 * t + 0.1, 0 * t, 0 * t])  # fmt: skip
+    for csv in (sure, unsure):
+        tmpl = map_template(csv)
+        marks = [ln for ln in _body(tmpl.text).splitlines() if "GUESS" in ln]
+        assert len(marks) == len(tmpl.guesses), (marks, tmpl.guesses)
+        s = tmpl.summary("m.toml")
+        if marks:
+            assert f"check its {len(marks)} GUESS line(s)" in s
+            assert "every value" not in s
+        else:
+            assert s.startswith("every value in m.toml comes from the column names")
+    assert map_template(sure).guesses == []
+    assert len(map_template(unsure).guesses) >= 3  # time unit, units, datum
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_name(tmp_path):
+    t = np.arange(50) * 0.01
+    csv = _rows(tmp_path / "bom.csv", ["time_ms", "height (m)"], [1000 * t, 10 + t],
+                bom=True)  # fmt: skip
+    path, tmpl = write_map_template(csv)
+    assert tmpl.columns[0] == "time_ms" and 'column = "time_ms"' in tmpl.text
+    load_log(csv, path)
