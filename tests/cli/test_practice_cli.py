@@ -200,7 +200,7 @@ def test_map_template_cli(tmp_path, capsys):
     csv.write_text(csv.read_text() + "\n".join(rows) + "\n")
     assert main(["map-template", str(csv)]) == 0
     out = capsys.readouterr().out
-    assert "every guess is confident" in out
+    assert "comes from the column names: it loads as written" in out
     written = tmp_path / "logger.map.toml"
     from kitejax.logs._channel_map import load_log
 
