@@ -500,7 +500,12 @@ class _Guesser:
             if j in self.used or not self.parsed[j] or not t:
                 continue
             s = set(t)
-            if s & {"pressure", "press", "pstatic"} or t == ["baro", "p"]:
+            pressure_unit = header_unit(self.names[j], "pressure") is not None
+            if (
+                s & {"pressure", "press", "pstatic"}
+                or t == ["baro", "p"]
+                or ("baro" in s and pressure_unit)  # baro_pa, baro (hPa)
+            ):
                 self.add("_".join(t), "pressure", [j], "static pressure")
             elif s & {"tether", "load", "tension"} and s & {"force", "tension", "load"}:
                 self.add(
