@@ -47,6 +47,13 @@ position = [0.0, 0.0, -0.5]       # m, body axes from the koush
 euler321_deg = [0.0, 0.0, 0.0]    # or orientation = 3x3 C, v_body = C v_sensor
 ```
 
+A unit written in a column header (`height (m)`, `Altitude (Ft-AGL)`, `t_ms`) must
+agree with the map's unit for that column, and a channel may not name one column
+twice (both errors). A CSV may start with a byte-order mark. Every loaded log then
+goes through the plausibility checks of `kitejax.logs._sanity` (sample intervals for
+the time unit, g at rest, pressure against height, free fall, jumps, positions
+against velocities), each finding a `kitejax.LogWarning`.
+
 Conversion of each column: `si = to_si(raw * scale + offset, unit)` (scale and offset in
 the column's own units, for logger counts and zero offsets). Latitude/longitude/altitude
 map to NED on a local tangent plane at `origin_lla` with the WGS-84 meridian and

@@ -124,7 +124,7 @@ hold = "drop"
 
 def _telemega_pad(path: str) -> tuple[list[float], float]:
     """GPS latitude, longitude, altitude of the first data row (the pad)."""
-    with open(path, encoding="utf-8", newline="") as f:
+    with open(path, encoding="utf-8-sig", newline="") as f:
         reader = csv.reader(f)
         header = [c.strip() for c in next(reader)]
         header[0] = header[0].lstrip("#").strip()

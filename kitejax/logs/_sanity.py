@@ -316,6 +316,8 @@ def _smoothed_rates(t: np.ndarray, h: np.ndarray):
     """`(t, v, dt)`: the vertical rate dh/dt of a height series on a uniform grid,
     after a 0.5-s median filter (spikes), by 2-s local linear fits."""
     dt = max(float(np.median(np.diff(t))), 0.02)
+    if (t[-1] - t[0]) / dt > 2.0e6:  # a stamp far off the rest: no uniform grid
+        return None
     tg = np.arange(t[0], t[-1], dt)
     n_med, n_fit = max(3, round(0.5 / dt) | 1), max(3, round(2.0 / dt) | 1)
     if tg.size < n_fit + n_med:
