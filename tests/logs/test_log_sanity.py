@@ -401,3 +401,15 @@ def test_check_log_on_a_log_built_in_python():
     assert kitejax.LogWarning is LogWarning and issubclass(LogWarning, UserWarning)
     assert kitejax.check_log is check_log
     assert math.isclose(kitejax.UNITS["ft/s"][1], FT, rel_tol=0, abs_tol=0)
+
+
+def test_the_planar_record_in_ms_declared_as_seconds_warns(tmp_path):
+    """The planar drop's outputs (an angle at 500 Hz, a rate at 1 kHz) logged with a
+    millisecond clock read as seconds: a 2-s and a 1-s 'attitude sensor'."""
+    d = _virtual(tmp_path, "planar_seed001", columns={"time": 1000.0})
+    _, found = _load(d)
+    by = {m.split("interval of ")[1].split(" is")[0]: m for m in found}
+    assert set(by) == {"'theta'", "'omega'"}, found
+    assert "is 2 s with time unit 's'" in by["'theta'"]
+    assert "is 1 s with time unit 's'" in by["'omega'"]
+    assert all(m.endswith("is the time column in ms?") for m in found)
