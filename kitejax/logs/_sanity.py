@@ -79,7 +79,6 @@ _APEX_G = (0.4, 1.8)  # -h''/g at a ballistic apogee
 _V_MAX = 1500.0  # m/s: beyond any parachute, kite or amateur-rocket flight
 _LLA_KM = 100.0
 _PV_RATIO = (0.7, 1.4)
-_FT = UNITS["ft"][1]
 
 
 @dataclass
