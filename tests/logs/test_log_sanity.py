@@ -383,6 +383,13 @@ def test_latitude_in_degrees_declared_as_radians_warns(tmp_path):
     assert len(found) == 1 and "from [log] origin_lla" in found[0], found
     assert "(deg or rad)" in found[0]
     mp.write_text(mp.read_text().replace('"rad", "rad"', '"deg", "deg"'))
+    # an origin 2 deg of latitude off: 222 km
+    mp.write_text(mp.read_text().replace("[52.0, 4.4,", "[50.0, 4.4,"))
+    _, found = _load(csv, mp)
+    assert len(found) == 1 and " km from [log] origin_lla" in found[0], found
+    # 2 deg of latitude on a ~6373 km meridian radius
+    assert 222.0 < float(found[0].split("lies up to ")[1].split(" km")[0]) < 223.0
+    mp.write_text(mp.read_text().replace("[50.0, 4.4,", "[52.0, 4.4,"))
     log, found = _load(csv, mp)
     assert found == []
     # 1e-5 deg of latitude per second ~ 1.11 m/s north
