@@ -249,6 +249,12 @@ def test_integer_seconds_are_read_as_seconds_by_the_heights(tmp_path):
     tmpl = map_template(csv)
     assert 'unit = "s"   # GUESS from the data (median step 1 -> 1 s' in tmpl.text
     assert any(g.startswith("line ") and '[time]: unit = "s"' in g for g in tmpl.guesses)
+    # a 0.2 Hz logger: stamps 5 apart would be a 200 Hz ms counter, but then the
+    # altitude would fall at 7000 m/s
+    csv = _rows(tmp_path / "c.csv", ["t", "alt"], [5 * t, 2000.0 - 35.0 * t])
+    assert 'unit = "s"   # GUESS from the data (median step 5 -> 5 s' in (
+        map_template(csv).text
+    )
     # a millisecond counter at 100 Hz: integer stamps 10 apart
     csv = _rows(tmp_path / "b.csv", ["t", "alt"], [10 * t, 2000.0 - 0.07 * t])
     assert 'unit = "ms"   # GUESS from the data (median step 10 -> 0.01 s' in (
