@@ -6,6 +6,7 @@ reference)."""
 import math
 import os
 import pathlib
+import re
 import warnings
 
 import numpy as np
@@ -314,3 +315,12 @@ def test_a_byte_order_mark_is_not_part_of_the_first_name(tmp_path):
     path, tmpl = write_map_template(csv)
     assert tmpl.columns[0] == "time_ms" and 'column = "time_ms"' in tmpl.text
     load_log(csv, path)
+
+
+def test_a_baro_column_with_a_pressure_unit_is_a_pressure(tmp_path):
+    t = np.arange(60) * 0.1
+    csv = _rows(tmp_path / "p.csv", ["time_s", "baro_hpa", "baro (mbar)", "baro_alt_m"],
+                [t, 1000.0 - t, 1000.0 - t, 100.0 + t])  # fmt: skip
+    kinds = {c: k for c, k in re.findall(r'\[channels\.(\w+)\]\nkind = "(\w+)"',
+                                         map_template(csv).text)}  # fmt: skip
+    assert kinds == {"baro_hpa": "pressure", "baro": "pressure", "baro_alt_m": "altitude"}
