@@ -339,19 +339,20 @@ def test_all_nan_channel_and_filter_keeping_nothing(files):
     )
 
 
-def test_readme_examples_parse(repo_root):
-    """The channel map and sensor file shown in the README are valid."""
+def test_docs_examples_parse(repo_root):
+    """The channel map of the flight-logs guide and the sensor file of the sensors
+    reference are valid."""
     import re
 
     from kitejax._toml import loads_toml
     from kitejax.identify._virtual import parse_sensors
-
-    text = (repo_root / "README.md").read_text()
-    start = text.index("### Flight logs, channel maps and virtual drop tests")
-    blocks = re.findall(r"```toml\n(.*?)```", text[start:], re.S)
     from kitejax.logs._channel_map import channel_map_from_text
 
-    cmap = channel_map_from_text(blocks[0], "README.md")
-    assert [c.name for c in cmap.channels] == ["gps"]
-    suite = parse_sensors(loads_toml(blocks[1], "README.md"))
+    guide = (repo_root / "docs" / "logs" / "index.md").read_text()
+    block = re.findall(r"```toml\n(.*?)```", guide, re.S)[0]
+    cmap = channel_map_from_text(block, "docs/logs/index.md")
+    assert [c.name for c in cmap.channels] == ["gps", "baro"]
+    sensors = (repo_root / "docs" / "reference" / "sensors.md").read_text()
+    block = re.findall(r"```toml\n(.*?)```", sensors, re.S)[0]
+    suite = parse_sensors(loads_toml(block, "docs/reference/sensors.md"))
     assert "baro" in [s.name for s in suite.sensors]
