@@ -494,19 +494,29 @@ def fit_command(args: argparse.Namespace) -> int:
             f"{', '.join(map(str, log_paths))}",
             file=sys.stderr,
         )
-    result = fit(
-        system,
-        records if len(records) > 1 else records[0],
-        specs,
-        method=table.get("method", "lm"),
-        max_steps=table.get("max_steps", 60),
-        outer_iterations=table.get("outer_iterations", 4),
-        start=getattr(args, "start", None) or table.get("start", "given"),
-        horizons=getattr(args, "horizons", None) or table.get("horizons"),
-        free_initial=free_initial,
-        ties=ties,
-        progress=None if quiet else True,
-    )
+
+    def run_fit(system, records):
+        return fit(
+            system,
+            records if len(records) > 1 else records[0],
+            specs,
+            method=table.get("method", "lm"),
+            max_steps=table.get("max_steps", 60),
+            outer_iterations=table.get("outer_iterations", 4),
+            start=getattr(args, "start", None) or table.get("start", "given"),
+            horizons=getattr(args, "horizons", None) or table.get("horizons"),
+            free_initial=free_initial,
+            ties=ties,
+            progress=None if quiet else True,
+        )
+
+    result = run_fit(system, records)
+    if descent is not None:  # event-triggered changes: the fitted model's crossings
+        from ..identify._descent import follow_fitted_changes
+
+        result, records[0], descent = follow_fitted_changes(
+            result, records[0], descent, lambda s, r: run_fit(s, [r])
+        )
     out = _default_out(args, log_paths)
     paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
     print(format_table(result))
@@ -518,7 +528,10 @@ def fit_command(args: argparse.Namespace) -> int:
     paths.update(after_fit(result, args, truths, held, out, inputs))
     _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
     print(f"wrote {', '.join(sorted(paths.values()))}")
-    return 0 if result.converged else 1
+    if not result.converged:
+        return 1
+    misfit = descent is not None and descent.get("status") == "misfit"
+    return 3 if misfit and not getattr(args, "allow_misfit", False) else 0
 
 
 # -- issue 9 (lambda_16 helper): --profile NAME... ------------------------------------
