@@ -305,7 +305,11 @@ from .config._descent_io import load_case as load_descent_case
 from .identify._descent import (
     descent_record,
     descent_report,
+    descent_summary,
+    fitted_change_times,
+    follow_fitted_changes,
     landing_from_fit,
+    landing_lines,
     phase_change_times,
     predict_landing,
     write_descent_summary,

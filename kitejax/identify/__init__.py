@@ -49,7 +49,11 @@ from ._virtual import parse_sensors as parse_sensors
 # point-mass descent (issue 13)
 from ._descent import descent_record as descent_record
 from ._descent import descent_report as descent_report
+from ._descent import descent_summary as descent_summary
+from ._descent import fitted_change_times as fitted_change_times
+from ._descent import follow_fitted_changes as follow_fitted_changes
 from ._descent import landing_from_fit as landing_from_fit
+from ._descent import landing_lines as landing_lines
 from ._descent import phase_change_times as phase_change_times
 from ._descent import predict_landing as predict_landing
 from ._descent import write_descent_summary as write_descent_summary

@@ -234,7 +234,7 @@ def _record_span(system, log, changes, t0, t1, windows) -> tuple[float, float]:
         t0 = max(lo, windows[first.name][1])
     if t1 is None:
         t1 = hi
-        labels = {p.label for p in system.phases if p.trigger == "log"}
+        labels = {p.label for p in system.phases}  # a later label: e.g. "landed"
         later = [t for lab, t in log.meta.get("phases", [])
                  if t > max(changes.values()) and lab not in labels]  # fmt: skip
         if later:

@@ -134,7 +134,22 @@ def _log_landing(log) -> dict | None:
     v_end = float(np.median(v)) if v.size else 0.0
     if v_end > 0.5:
         return dict(t=float(t[-1] + h[-1] / v_end), how="its last 5 s extrapolated")
-    return dict(t=float(t[-1]), how="its end", steady_height=float(np.median(h[end])))
+    return dict(t=float(t[-1]), how="its end")
+
+
+def _steady_end(log) -> float | None:
+    """The height at which the log's last 5 s hold steady (sink under 0.5 m/s), when
+    that is more than 20 m above the ground; else None."""
+    s = _series(log)
+    if s is None or s[0].size < 3:
+        return None
+    t, h, _ = s
+    end = t > t[-1] - 5.0
+    _, v, _ = _sink(t[end], h[end], seconds=1.0)
+    if not v.size or abs(float(np.median(v))) > 0.5:
+        return None
+    level = float(np.median(h[end]))
+    return level if level > 20.0 else None
 
 
 def log_plausibility(system, log, info: dict, channels=None) -> dict:
@@ -166,10 +181,10 @@ def log_plausibility(system, log, info: dict, channels=None) -> dict:
             f"free fall gives {ff['free_fall']:.0f} m: check the altitude unit (feet "
             "declared as metres are 3.28x) and the time unit"
         )
-    land = res["landing"]
-    if land is not None and "steady_height" in land and land["steady_height"] > 20.0:
+    level = _steady_end(log)
+    if level is not None:
         res["warnings"].append(
-            f"the log ends steady at {land['steady_height']:.0f} m above ground: if "
+            f"the log ends steady at {level:.0f} m above ground: if "
             "its altitude is above sea level, set [log] ground_altitude_msl in the "
             "map (or map the height above the pad)"
         )
