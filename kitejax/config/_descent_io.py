@@ -130,8 +130,25 @@ def _initial(ini: Section, system: PointMassDescent):
                 f"time = ... (s) to simulate it without a log",
                 f"phases.{p.name}",
             )
+    _check_above_apogee(ini, system, -pos[2], vel[2])
     y0 = system.initial_state(pos, velocity_ned=vel, t0=t0, time_since_apogee=apo)
     return y0, t0
+
+
+def _check_above_apogee(ini: Section, system: PointMassDescent, h, v_down) -> None:
+    """A start at apogee (sink rate under 1 m/s) below an altitude trigger: that phase
+    would open at apogee, with or before the phases listed ahead of it."""
+    if not abs(v_down) < 1.0:
+        return
+    for p in system.phases:
+        if p.trigger == "altitude" and float(p.at) >= h:
+            raise ini.doc.error(
+                f"phase '{p.name}': deployment altitude {float(p.at):g} m is at or above "
+                f"the start at apogee ({h:g} m above ground), so '{p.name}' would open "
+                "at apogee: check its altitude (m above ground) and the start",
+                f"phases.{p.name}",
+                "altitude",
+            )
 
 
 class DescentCase:

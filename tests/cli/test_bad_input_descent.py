@@ -205,3 +205,21 @@ def test_barometer_only_landing_is_not_determined(tmp_path, capsys):
     assert "+- 0 m" not in out
     assert "fixed, so not in it: mass, drogue.t_fill" not in out  # drogue open before
     assert "wind.speed" in out.split("landing spread:")[1].splitlines()[0]
+
+
+def test_simulate_main_above_the_apogee_start(tmp_path, capsys):
+    """`kitejax simulate` from apogee with the main's altitude above it: exit 2 naming
+    the main and the apogee (not the drogue)."""
+    system = _edited(
+        tmp_path, PROM,
+        ('trigger = "log"         # state_name = "main"\ntime = 158.0',
+         'trigger = "altitude"\naltitude = 5000.0'),
+    )  # fmt: skip
+    code, out, err = _run(capsys, ["simulate", system, "--out", tmp_path / "o"])
+    assert code == 2, err
+    line = err.strip()
+    assert "\n" not in line and "drogue" not in line
+    assert (
+        "phase 'main': deployment altitude 5000 m is at or above the start at apogee"
+        in line
+    )
