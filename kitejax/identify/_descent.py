@@ -438,9 +438,10 @@ def _moved(info, new) -> bool:
         if t is None:
             continue
         old = info["changes"][name]
-        lo, hi = sorted((old, t))
-        if np.any((times >= lo) & (times < hi)):
-            return True
+        ex = info["windows"][name][1] - info["windows"][name][0]
+        for lo, hi in (sorted((old, t)), sorted((old + ex, t + ex))):
+            if np.any((times >= lo) & (times < hi)):
+                return True
     return False
 
 
@@ -483,15 +484,20 @@ def follow_fitted_changes(result, record: FitRecord, info: dict, run_fit,
         **info["changes"],
         **{k: v for k, v in new.items() if v is not None},
     }
-    info["change_source"] = _change_sources(result.system, info)
+    for p in result.system.phases:  # a free phase time: the fitted one
+        if p.trigger in ("time", "log") and p.parameter in result.names:
+            info["changes"][p.name] = float(result.value(p.parameter))
+    info["change_source"] = _change_sources(result.system, info, result.names)
     return result, record, info
 
 
-def _change_sources(system, info) -> dict:
+def _change_sources(system, info, free=()) -> dict:
     out = {}
     for p in system.phases:
         if p.trigger in ("apogee", "altitude"):
             out[p.name] = "fitted model"
+        elif p.parameter in free:
+            out[p.name] = f"fitted ({p.parameter} free)"
         elif p.name in info["gaps"]:
             out[p.name] = "middle of a data gap"
         else:

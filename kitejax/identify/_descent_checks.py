@@ -194,13 +194,22 @@ def log_plausibility(system, log, info: dict, channels=None) -> dict:
 # -- after the fit -----------------------------------------------------------------
 
 
-def _gap_warnings(system, info, landing) -> list[str]:
+def _gap_warnings(result, info, landing) -> list[str]:
     out = []
     for name, g in info.get("gaps", {}).items():
         where = (
             f"a data gap {g['start_s']:.2f}-{g['end_s']:.2f} s ({g['length_s']:.2f} s)"
         )
-        if g["how"] == "log":
+        if g["how"] == "log" and f"{name}.time" in result.names:
+            s = _std_of(result.uncertainty, f"{name}.time")
+            unc = "" if s is None else f" +- {s:.2g}"
+            out.append(
+                f"phase {name!r}: its change lies in {where} (the phase column first "
+                f"shows it at {g['label_s']:.2f} s); {name}.time is free and fitted at "
+                f"{float(result.value(f'{name}.time')):.2f}{unc} s; the samples to "
+                f"{info['windows'][name][1]:.2f} s are left out"
+            )
+        elif g["how"] == "log":
             out.append(
                 f"phase {name!r}: its change lies in {where}: the phase column first "
                 f"shows it at {g['label_s']:.2f} s, after the gap; the change is taken "
@@ -362,7 +371,7 @@ def descent_checks(result, info: dict, landing: dict | None) -> dict:
     """
     plaus = info.get("plausibility") or dict(phases={}, warnings=[], misfit=[])
     warnings = list(plaus["warnings"])
-    warnings += _gap_warnings(result.system, info, landing)
+    warnings += _gap_warnings(result, info, landing)
     warnings += _event_warnings(result.system, info)
     warnings += _short_phase_warnings(result, info)
     misfit = list(plaus["misfit"]) + _cds_misfits(result.system, plaus)

@@ -214,9 +214,10 @@ def test_fixed_zero_wind_landing_is_not_determined_and_fixed_are_listed():
     line, spread = kj.landing_lines(res)
     assert "horizontal position not determined (wind fixed at 0 m/s" in line
     assert "+- 0 m" not in line and "north" not in line
-    expect = ["mass", "drogue.CdS", "main.t_fill", "main.time", "h_ground_msl", "T0", "p0", "lapse",
-              "wind.speed", "wind.direction_deg", "g", "y0[0] (x_N)", "y0[1] (y_E)",
-              "y0[2] (z_D)", "y0[3] (v_N)", "y0[4] (v_E)", "y0[5] (v_D)"]  # fmt: skip
+    expect = ["mass", "drogue.CdS", "main.t_fill", "main.time", "h_ground_msl",
+              "T0", "p0", "lapse", "wind.speed", "wind.direction_deg", "g",
+              "y0[0] (x_N)", "y0[1] (y_E)", "y0[2] (z_D)", "y0[3] (v_N)",
+              "y0[4] (v_E)", "y0[5] (v_D)"]  # fmt: skip
     assert res["fixed"] == expect
     assert spread == "landing spread: fixed, so not in it: " + ", ".join(expect)
     _, rec2, _ = kj.descent_record(_log_phase_system(0.0), log)
@@ -419,3 +420,26 @@ def test_short_main_with_a_free_fill_time_is_flagged_in_a_real_fit():
                     outer_iterations=2)  # fmt: skip
     w = descent_checks(result, info, None)["warnings"]
     assert any("phase 'main'" in x and "main.t_fill" in x for x in w), w
+
+
+@pytest.mark.slow
+def test_free_change_time_in_a_gap_is_placed_by_the_data(true_crossing):
+    """The virtual main's `log` change inside a 44-49 s gap with main.time free: the
+    data after the gap place it at the true crossing (45.5 s, not the gap's end nor
+    its middle), and the drag area is the truth's, both within 3 standard errors."""
+    log = _drop_log(cut=(44.0, 49.0), state_at=true_crossing)
+    system, rec, info = kj.descent_record(_log_phase_system(), log)
+    free = ["drogue.CdS", "main.CdS", "main.time", "y0[0]", "y0[1]", "y0[2]"]
+    result = kj.fit(system, rec, free, max_steps=40, outer_iterations=2)
+    result, rec, info = kj.follow_fitted_changes(
+        result, rec, info, lambda s, r: kj.fit(s, r, free)
+    )
+    std = dict(zip(result.names, result.uncertainty.std_coloured, strict=True))
+    t = result.value("main.time")
+    # the time the model opens the main: its trigger (the truth's crossing) is where
+    # the true smoothstep starts too
+    assert abs(t - true_crossing) < 3 * std["main.time"] + 0.05, (t, std)
+    assert abs(result.value("main.CdS") - 12.0) < 3 * std["main.CdS"]
+    assert info["changes"]["main"] == pytest.approx(t)
+    w = descent_checks(result, info, None)["warnings"]
+    assert any("main.time is free and fitted at" in x for x in w), w
