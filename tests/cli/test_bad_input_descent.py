@@ -185,6 +185,8 @@ def test_sea_level_heights_land_long_after_the_log(shared_data, tmp_path, capsys
 
 
 @pytest.mark.slow
+# the GPS altitude is ~200 m off the barometric height at the start (fitted as a bias)
+@pytest.mark.filterwarnings("ignore:record 0. the initial position")
 def test_gap_across_the_main_is_a_warning(shared_data, tmp_path, capsys):
     log = _telemega(shared_data, tmp_path, cut=(150.0, 165.0))
     code, out, err = _fit(capsys, tmp_path, log, PROM, "--map", PROM_MAP)
