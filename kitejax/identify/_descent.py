@@ -694,7 +694,10 @@ def descent_report(result, info: dict, record: FitRecord) -> list[str]:
     order = [p.name for p in system.phases]
     series = _altitude_series(record.log)
     for k, p in enumerate(system.phases):
-        a = max(changes[p.name] + p.exclude, info["t0"])
+        a = max(
+            info.get("windows", {}).get(p.name, (0, changes[p.name] + p.exclude))[1],
+            info["t0"],
+        )
         b = min(changes[order[k + 1]] if k + 1 < len(order) else math.inf, info["t1"])
         if series is None or not b > a:
             continue
