@@ -324,7 +324,7 @@ def _short_phase_warnings(result, info) -> list[str]:
             v, s = float(result.value(n)), _std_of(u, n)
             if s is not None and math.isfinite(s) and s > _REL_STD * abs(v):
                 out.append(
-                    f"phase {p.name!r} is too short to determine {n}: {v:.4g} +- "
+                    f"phase {p.name!r} does not determine {n}: {v:.4g} +- "
                     f"{s:.2g} ({100 * s / max(abs(v), 1e-300):.0f} %), {why}"
                 )
         tf = f"{p.name}.t_fill"
@@ -336,20 +336,18 @@ def _short_phase_warnings(result, info) -> list[str]:
 def _fill_warnings(p, u, span, why) -> list[str]:
     tf, cds = float(p.t_fill), f"{p.name}.CdS"
     out = []
-    if span < 5.0 * tf or tf <= p.exclude:
-        hidden = (
-            (
-                " and the opening lies inside the exclusion window, so only its "
-                "integrated effect on the height is seen"
-            )
-            if tf <= p.exclude
-            else ""
-        )
+    if span < 5.0 * tf:
         out.append(
-            f"phase {p.name!r}: {p.name}.t_fill = {tf:.3g} s is free but the phase is "
-            f"{span / tf:.1f} fill times long ({why}){hidden}: the fill time and the "
-            "drag area trade against each other; fix t_fill unless the opening is "
-            "sampled densely"
+            f"phase {p.name!r} is only {span / tf:.1f} fill times long ({why}): too "
+            f"short to determine {p.name}.t_fill = {tf:.3g} s, which trades against "
+            f"{cds}; fix t_fill, or fit a longer part of the phase"
+        )
+    if tf <= p.exclude:
+        out.append(
+            f"phase {p.name!r}: the opening ({p.name}.t_fill = {tf:.3g} s) lies inside "
+            f"the {p.exclude:g} s exclusion window, so the fit sees only its integrated "
+            f"effect on the height, which trades against {cds}; fix t_fill unless the "
+            "opening is sampled (a shorter exclude)"
         )
     r = _corr_of(u, cds, f"{p.name}.t_fill")
     if r is not None and abs(r) > _CORR:

@@ -271,9 +271,9 @@ def test_short_phase_flags_a_fill_time_it_cannot_determine():
     names = ["main.CdS", "main.t_fill"]
     fake = _fake_fit(system, names, [1.0, 2.4], [[1, 0.99], [0.99, 1]])
     w = descent_checks(fake, info, None)["warnings"]
-    assert any("too short to determine main.t_fill: 3 +- 2.4 (80 %)" in x for x in w), w
-    assert any("2.0 fill times long" in x and "inside the exclusion window" in x
-               for x in w)  # fmt: skip
+    assert any("does not determine main.t_fill: 3 +- 2.4 (80 %)" in x for x in w), w
+    assert any("only 2.0 fill times long" in x and "too short" in x for x in w)
+    assert any("lies inside the 4 s exclusion window" in x for x in w)
     assert any("correlate at +0.990" in x for x in w)
     assert not any("main.CdS:" in x for x in w)  # 1.0 of 12 is 8 %
     system, rec, info = kj.descent_record(truth, log)
