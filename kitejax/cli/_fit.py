@@ -511,7 +511,7 @@ def fit_command(args: argparse.Namespace) -> int:
         )
 
     result = run_fit(system, records)
-    if descent is not None and len(records) == 1:  # event changes: the fitted model's
+    if descent is not None and len(records) == 1:  # event changes: the fitted ones
         from ..identify._descent import follow_fitted_changes
 
         result, records[0], descent = follow_fitted_changes(

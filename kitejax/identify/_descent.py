@@ -810,7 +810,13 @@ def descent_summary(result, record: FitRecord, info: dict, *, samples: int = 200
     standard errors; the identifiability notes; the landing prediction with the
     parameters its spread leaves out; the plausibility `warnings` and `misfit`
     findings ([`descent_checks`][]) and `status` (`"misfit"` when there is one,
-    else `"ok"`)."""
+    else `"ok"`).
+
+    Without [`follow_fitted_changes`][] first, the fitted model's event change
+    times are still read and reported, and a warning says when the samples left out
+    follow the log's crossing instead."""
+    if "fitted_changes" not in info and "source_log" in info:
+        info = _read_fitted_changes(result, info)
     notes = descent_report(result, info, record)
     landing = landing_from_fit(result, record, samples=samples,
                                extra_sigma=_gap_sigma(result, info) or None)  # fmt: skip
@@ -822,6 +828,25 @@ def descent_summary(result, record: FitRecord, info: dict, *, samples: int = 200
                 t1=info["t1"], gaps=gaps, refits=info.get("refits", 0), notes=notes,
                 excluded_samples=info["excluded"], landing=landing,
                 fixed_parameters=landing["fixed"])  # fmt: skip
+
+
+def _read_fitted_changes(result, info) -> dict:
+    """`info` with the fitted model's event change times (no refit): phases whose
+    samples left out would differ are `unsettled`."""
+    info = dict(info)
+    new = fitted_change_times(result.system, result.y0s[0], info["t0"], info["t1"])
+    info["unsettled"] = [
+        k for k in new if new[k] is not None and _moved(info, {k: new[k]})
+    ]
+    info["record_changes"] = {k: info["changes"][k] for k in info["unsettled"]}
+    info["refits"] = 0
+    info["fitted_changes"] = new
+    info["changes"] = {
+        **info["changes"],
+        **{k: v for k, v in new.items() if v is not None},
+    }
+    info["change_source"] = _change_sources(result.system, info, result.names)
+    return info
 
 
 def _pm(x, s, fmt) -> str:

@@ -240,6 +240,14 @@ def _event_warnings(system, info) -> list[str]:
                 f"{info['t1']:.2f} s; its samples are those after the log's crossing"
             )
     for name in info.get("unsettled", []):
+        if info.get("refits", 0) == 0 and name in info.get("record_changes", {}):
+            out.append(
+                f"phase {name!r}: the fitted model changes at "
+                f"{info['changes'][name]:.2f} s, but the samples left out follow the "
+                f"record's {info['record_changes'][name]:.2f} s: rebuild the record "
+                "at the fitted time (follow_fitted_changes) and refit"
+            )
+            continue
         out.append(
             f"phase {name!r}: its fitted change time still moved after "
             f"{info.get('refits', 0)} refit(s); the samples left out follow the last"

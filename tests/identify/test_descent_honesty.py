@@ -126,6 +126,20 @@ def test_altitude_trigger_follows_the_fitted_model(true_crossing):
     assert info["change_source"]["main"] == "fitted model"
 
 
+def test_summary_without_the_refit_reports_the_fitted_change(true_crossing):
+    """A summary of a record that still follows the log's crossing of 380 m: its
+    change_s is the fitted model's crossing, and a warning says that the samples
+    left out do not follow it yet."""
+    log = _drop_log()
+    _, rec, info = kj.descent_record(_design(), log)
+    truth, y0 = _truth()
+    summary = kj.descent_summary(_as_fitted(truth, y0), rec, info, samples=4)
+    assert summary["phases"]["main"]["change_s"] == pytest.approx(true_crossing, abs=0.01)
+    t380 = _baro_crossing(log, 380.0)
+    msg = f"but the samples left out follow the record's {t380:.2f} s"
+    assert any(msg in w for w in summary["warnings"]), summary["warnings"]
+
+
 def test_altitude_trigger_in_a_data_gap_is_said(true_crossing):
     """All rows from 44 s to 49 s gone (the main opens at 45.5 s): the log's crossing
     is interpolated across the gap (not its first sample after it), the model places
