@@ -25,8 +25,16 @@ Defaults that work:
   first window to the landing, the start from the log (or `[fit] y0`); it also writes
   `descent.json` (drag areas, identifiability notes, the landing prediction) and
   `descent.png`.
-- Outputs go to `--out` (default `out/fit_<log name>/`): `fit.json`, figures; a table
-  on stdout, progress (iteration, cost, step) on stderr unless `--quiet`.
+- Outputs go to `--out` (default `out/fit_<log name>/`, checked before any work, see
+  `kitejax.cli._outdir`): the parameter table on stdout first, then `fit.json` and
+  the figures; progress (iteration, cost, step) on stderr unless `--quiet`.
+- `--t0`/`--t1` (or `[fit] t0`/`t1`) fit a window of the record: a sample is in it
+  when its measured instant, the time stamp minus the channel's latency, is. A window
+  that starts after the system file's scenario starts takes its initial state from
+  the log's first samples in the window (rigid-body systems) unless `[fit] y0` is
+  given.
+- Ctrl-C stops the fit (exit code 130) and writes the best iterate so far to
+  `best-iterate.json` in the output folder.
 
 The `[fit]` table (validated here; the system loaders skip it):
 
@@ -57,7 +65,7 @@ itself, which then stays at its start value unless freed) with a note saying whi
 symmetry is lost, and `--tie 'lambda_26=-lambda_35'` adds or replaces one.
 
 Exit code: 0 converged, 1 finished without convergence (the report is still written,
-for the best iterate), 2 bad input.
+for the best iterate), 2 bad input or an operating-system error, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -361,6 +369,27 @@ def record_start(system, doc, table, log, system_path):
     t0, t1 = table.get("t0"), table.get("t1")
     if y0 is None or controls is None:
         scen = _scenario(system, doc)
+    late = (
+        y0 is None
+        and scen is not None
+        and t0 is not None
+        and float(t0) > float(scen[1]) + 1e-9
+    )
+    if late:  # the scenario's state is at its own start, not at the window's
+        y0 = _y0_from_log(system, log)
+        if y0 is None:
+            raise ValueError(
+                f"t0 = {t0:g} s is after the start of the scenario in {system_path} "
+                f"(t = {float(scen[1]):g} s), whose initial state does not hold there: "
+                f"give [fit] y0 = [...] ({n} values: {list(system.state_names())}) for "
+                f"t0, or fit from {float(scen[1]):g} s"
+            )
+        print(
+            f"kitejax fit: t0 = {t0:g} s is after the scenario's start "
+            f"({float(scen[1]):g} s): the initial state comes from the log's first "
+            f"samples at t0 (give [fit] y0 to set it)",
+            file=sys.stderr,
+        )
     if y0 is None and scen is not None:
         y0 = np.asarray(scen[0])
         if t0 is None:
@@ -399,6 +428,45 @@ def _descent_record(system, table, log, n_logs):
                           segments=table.get("segments", 1))  # fmt: skip
 
 
+def _check_channels(table, log, system_path, log_path) -> None:
+    """`[fit] channels` names that the log lacks: an error naming them."""
+    missing = [c for c in table.get("channels") or () if c not in log]
+    if missing:
+        raise ConfigError(
+            f"{system_path}: [fit] channels names {missing}, which the log "
+            f"{log.source or log_path} does not have (its channels: {list(log.names())})"
+        )
+
+
+def window_log(log, t0, t1, where=""):
+    """The samples of `log` whose measured instant (time stamp minus the channel's
+    latency) lies in `[t0, t1]` (None: open); channels left empty are dropped.
+
+    The simulation is compared with a channel at its stamps minus its latency, so the
+    window is cut there, not at the stamps. Raises `ValueError` naming the window and
+    the log's span when nothing is left."""
+    import dataclasses
+
+    lo = -math.inf if t0 is None else float(t0)
+    hi = math.inf if t1 is None else float(t1)
+    if not hi > lo:
+        raise ValueError(f"the fit window needs t1 > t0, got t0 = {t0}, t1 = {t1}")
+    out = {}
+    for name, ch in log.channels.items():
+        r = ch.restrict(lo + ch.latency, hi + ch.latency)
+        if r is not None:
+            out[name] = r
+    if not out:
+        spans = [(float(c.model_times[0]), float(c.model_times[-1])) for c in log]
+        first, last = min(a for a, _ in spans), max(b for _, b in spans)
+        raise ValueError(
+            f"the fit window [{lo:g}, {hi:g}] s holds no samples of "
+            f"{log.source or where}: the log spans [{first:.6g}, {last:.6g}] s "
+            f"(measured instants: time stamps minus each channel's latency)"
+        )
+    return dataclasses.replace(log, channels=out)
+
+
 class _Records(NamedTuple):
     system: Any  # the system (a descent fit may rebuild it from the log's phases)
     records: list  # FitRecord per log
@@ -416,14 +484,14 @@ def _fit_records(args, system, doc, table, log_paths, loaded) -> _Records:
     records, held, inputs = [], [], {"system": args.system}
     descent = None
     for k, (log_path, (log, map_path)) in enumerate(zip(log_paths, loaded, strict=True)):
+        _check_channels(table, log, args.system, log_path)
         log, held_log = split_for_validation(log, getattr(args, "validate", None))
         if _is_descent(system):  # point-mass descent (issue 13): phases from the log
             system, rec, descent = _descent_record(system, table, log, len(log_paths))
         else:
+            if table.get("t0") is not None or table.get("t1") is not None:
+                log = window_log(log, table.get("t0"), table.get("t1"), log_path)
             y0, t0, t1, controls = record_start(system, doc, table, log, args.system)
-            if t0 is not None or t1 is not None:
-                lo, hi = log.span()
-                log = log.restrict(lo if t0 is None else t0, hi if t1 is None else t1)
             rec = FitRecord(
                 log=log,
                 y0=y0,
@@ -463,19 +531,124 @@ def _default_out(args, log_paths) -> str:
     return os.path.join("out", f"fit_{stem}")
 
 
+def _window_options(args, table) -> None:
+    """`--t0`/`--t1` override `[fit] t0`/`t1` (checked: finite, t1 > t0)."""
+    for key in ("t0", "t1"):
+        v = getattr(args, key, None)
+        if v is None:
+            continue
+        if not math.isfinite(v):
+            raise ValueError(f"--{key} must be a finite time (s), got {v}")
+        table[key] = float(v)
+    t0, t1 = table.get("t0"), table.get("t1")
+    if t0 is not None and t1 is not None and not t1 > t0:
+        raise ValueError(f"the fit window needs t1 > t0, got t0 = {t0:g}, t1 = {t1:g}")
+
+
+def _keep_best(out: str):
+    """A rescue for Ctrl-C: the best iterate so far to `best-iterate.json`."""
+    import json
+
+    from .._atomic import atomic_write_text
+    from ..identify._solver import best_iterate
+    from ._outdir import BEST_ITERATE
+
+    def keep() -> str:
+        best = best_iterate()
+        if best is None:
+            return "no iterate yet, nothing written"
+        path = os.path.join(out, BEST_ITERATE)
+        doc = {
+            "status": "interrupted",
+            "note": "the best iterate of the solver stage that was running when the "
+            "fit was interrupted (not a converged fit; no uncertainty)",
+            "outer_iteration": best.outer,
+            "iteration": best.iteration,
+            "cost": best.cost,
+            "parameters": {
+                n: float(v) for n, v in zip(best.names, best.values, strict=True)
+            },
+        }
+        atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
+        return f"best iterate so far (iteration {best.iteration}) written to {path}"
+
+    return keep
+
+
+def _drop_stale_best(out: str) -> None:
+    """A finished fit: remove a `best-iterate.json` an earlier interrupted fit wrote."""
+    from .._atomic import OutputFolder
+    from ._outdir import BEST_ITERATE
+
+    if OutputFolder(out).owns(BEST_ITERATE):
+        os.unlink(os.path.join(out, BEST_ITERATE))
+
+
+def _run_fit(system, records, specs, table, args, ties, quiet, out):
+    """`kitejax.fit` with Ctrl-C kept (the best iterate) and the fit's warnings
+    collected (they are printed once, with the result)."""
+    import warnings
+
+    from ..identify._fit import fit
+    from ..identify._solver import clear_best_iterate
+    from ._interrupt import Interrupted, interrupted_line, rescue
+
+    clear_best_iterate()
+    failure = None
+    with warnings.catch_warnings(record=True) as caught, rescue(_keep_best(out)):
+        warnings.simplefilter("always")
+        try:
+            result = fit(
+                system,
+                records if len(records) > 1 else records[0],
+                specs,
+                method=table.get("method", "lm"),
+                max_steps=table.get("max_steps", 60),
+                outer_iterations=table.get("outer_iterations", 4),
+                start=getattr(args, "start", None) or table.get("start", "given"),
+                horizons=getattr(args, "horizons", None) or table.get("horizons"),
+                free_initial=bool(getattr(args, "free_initial", False)),
+                ties=ties,
+                progress=None if quiet else True,
+            )
+        except KeyboardInterrupt:  # keep the best iterate while the rescue is set
+            failure = Interrupted(interrupted_line())
+        except BaseException as e:
+            failure = e
+    if failure is not None:
+        _reissue(caught, ())
+        raise failure
+    shown = set(result.warnings)
+    if result.uncertainty is not None:
+        shown |= set(result.uncertainty.warnings)
+    _reissue(caught, shown)
+    return result
+
+
+def _reissue(caught, shown) -> None:
+    """Warn again (through the command line's printer) what `caught` recorded, less
+    the texts in `shown` (the parameter table prints those)."""
+    import warnings
+
+    for w in caught:
+        if str(w.message) not in shown:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
 def fit_command(args: argparse.Namespace) -> int:
     """Run `kitejax fit` (see the module docstring); returns the exit code."""
     from ..config._system_file import load_system
-    from ..identify._fit import fit
     from ..identify._report import format_table, write_report
     from ._validation import after_fit, load_truths
 
     log_paths = args.log if isinstance(args.log, list) else [args.log]
+    out = _default_out(args, log_paths)
     loaded = [load_log_arg(p, args.map) for p in log_paths]
     truths = load_truths(args, log_paths)
     doc = load_toml(args.system)
     system = load_system(doc)
     table = read_fit_table(doc, len(system.state_names()))
+    _window_options(args, table)
     free_initial = bool(getattr(args, "free_initial", False))
     specs = _free_specs(
         system, table, args.free or table.get("free"), args.system, free_initial
@@ -494,22 +667,10 @@ def fit_command(args: argparse.Namespace) -> int:
             f"{', '.join(map(str, log_paths))}",
             file=sys.stderr,
         )
-    result = fit(
-        system,
-        records if len(records) > 1 else records[0],
-        specs,
-        method=table.get("method", "lm"),
-        max_steps=table.get("max_steps", 60),
-        outer_iterations=table.get("outer_iterations", 4),
-        start=getattr(args, "start", None) or table.get("start", "given"),
-        horizons=getattr(args, "horizons", None) or table.get("horizons"),
-        free_initial=free_initial,
-        ties=ties,
-        progress=None if quiet else True,
-    )
-    out = _default_out(args, log_paths)
+    result = _run_fit(system, records, specs, table, args, ties, quiet, out)
+    print(format_table(result), flush=True)  # the result first, then the files
     paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
-    print(format_table(result))
+    _drop_stale_best(out)
     if descent is not None:
         from ..identify._descent import write_descent_summary
 

@@ -5,13 +5,24 @@
 `kitejax montecarlo FILE --samples N --out DIR` and `kitejax sensitivity FILE --out DIR`
 run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables. The CLI
 always computes in float64.
+
+Every verb that writes checks its `--out` folder before any work
+(`kitejax.cli._outdir`), never replaces a file kitejax did not write there unless
+`--force`, and writes atomically with the umask's permissions (`kitejax._atomic`).
+Exit codes: 0 success, 1 a fit or simulation that did not converge or failed, 2 bad
+input or any operating-system error (one line on stderr, no traceback), 130
+interrupted by Ctrl-C (`kitejax.cli._interrupt`). Warnings are printed once each, as
+one line `warning: <text>`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import sys
+import warnings
 
 __all__ = ["main"]
 
@@ -67,6 +78,7 @@ def _build_parser() -> argparse.ArgumentParser:
     si.add_argument("--out", default=None, help="output folder (default: ./out/<name>)")
     si.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
     si.add_argument("--no-plot", action="store_true", help="skip the figure")
+    _add_force(si)
 
     fi = sub.add_parser("fit", help="fit free parameters to a flight log")
     fi.add_argument(
@@ -78,6 +90,20 @@ def _build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--free", nargs="+", default=None, help="names of free parameters")
     fi.add_argument("--map", default=None, help="channel map (TOML) for the CSV")
     fi.add_argument("--out", default=None, help="output folder")
+    _add_force(fi)
+    fi.add_argument(
+        "--t0",
+        type=float,
+        default=None,
+        help="fit the record from this time (s; overrides [fit] t0): samples whose "
+        "measured instant (time stamp minus the channel's latency) is at or after it",
+    )
+    fi.add_argument(
+        "--t1",
+        type=float,
+        default=None,
+        help="fit the record up to this time (s; overrides [fit] t1), likewise",
+    )
     fi.add_argument(
         "--start",
         choices=("given", "equation-error"),
@@ -136,6 +162,7 @@ def _build_parser() -> argparse.ArgumentParser:
     md.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
     md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
+    _add_force(md)
     _add_study_parsers(sub)
 
     # -- practice verbs and options (kitejax.cli._practice), compilation cache --
@@ -143,9 +170,18 @@ def _build_parser() -> argparse.ArgumentParser:
     from ._practice import register
 
     register(sub)
+    _add_force(sub.choices["predict"])
     for sp in sub.choices.values():
         add_cache_arguments(sp)
     return p
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace files in the output folder that kitejax did not write",
+    )
 
 
 # --- Monte Carlo and sensitivity studies (issue 11) ---
@@ -158,6 +194,7 @@ def _add_study_parsers(sub) -> None:
     mc.add_argument("--chunk-size", type=int, default=None, help="members per call")
     mc.add_argument("--no-plot", action="store_true", help="skip the figures")
     mc.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_force(mc)
     se = sub.add_parser("sensitivity", help="local and Sobol sensitivities")
     se.add_argument("file", help="system file with [sensitivity] (or a file naming one)")
     se.add_argument("--out", required=True, help="output folder")
@@ -165,6 +202,7 @@ def _add_study_parsers(sub) -> None:
     se.add_argument("--seed", type=int, default=None, help="seed (default: file)")
     se.add_argument("--no-plot", action="store_true", help="skip the figures")
     se.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_force(se)
 
 
 STUDY_COMMANDS = {
@@ -173,41 +211,118 @@ STUDY_COMMANDS = {
 }
 
 
+def _out_folder(args: argparse.Namespace) -> str | None:
+    """The output folder of a writing verb, as far as it is known before any work
+    (`simulate` without `--out` writes to `out/<name>`, known once its file is read:
+    guarded when written)."""
+    command = args.command
+    if command == "fit":
+        from ._fit import _default_out
+
+        return _default_out(args, args.log if isinstance(args.log, list) else [args.log])
+    if command == "predict" and args.out is None:
+        stem = os.path.splitext(os.path.basename(os.path.normpath(args.log)))[0]
+        return os.path.join("out", f"predict_{stem}")
+    return getattr(args, "out", None)
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    from ._outdir import OUTPUTS, check_out
+
+    if args.command not in OUTPUTS:
+        return
+    out = _out_folder(args)
+    if out is not None:
+        check_out(out, args.command, force=bool(getattr(args, "force", False)))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ._practice import dispatch
+
+    _check_out(args)
+    code = dispatch(args.command, args)
+    if code is not None:
+        return int(code)
+    if args.command == "fit":
+        from ._fit import fit_command
+
+        return int(fit_command(args) or 0)
+    if args.command == "make-drop":
+        from ._virtual import make_drop_command
+
+        return int(make_drop_command(args) or 0)
+    if args.command in STUDY_COMMANDS:
+        module, func = STUDY_COMMANDS[args.command].split(":")
+        return int(getattr(importlib.import_module(module), func)(args) or 0)
+    return _system_command(args.command, args)
+
+
+def _os_error_line(e: OSError) -> str:
+    """One line for an operating-system error: the path and the reason."""
+    if e.strerror and e.filename:
+        return f"{e.filename}: {e.strerror}" + (
+            f" (-> {e.filename2})" if getattr(e, "filename2", None) else ""
+        )
+    return str(e) or type(e).__name__
+
+
+@contextlib.contextmanager
+def warnings_once():
+    """Python warnings as one line `warning: <text>` on stderr (no source path),
+    each distinct text once."""
+    seen: set[str] = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        if text in seen:
+            return
+        seen.add(text)
+        print(f"warning: {text}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from .._toml import ConfigError
+    from .._atomic import guard_outputs
+    from ._interrupt import (
+        EXIT_INTERRUPTED,
+        Interrupted,
+        interrupt_handling,
+        interrupted_line,
+    )
 
     args = _build_parser().parse_args(argv)
     from ._cache import configure_cache
-    from ._practice import dispatch
 
-    _, restore = configure_cache(args)
-    try:
-        code = dispatch(args.command, args)
-        if code is not None:
-            return int(code)
-        if args.command == "fit":
-            from ._fit import fit_command
-
-            return int(fit_command(args) or 0)
-        if args.command == "make-drop":
-            from ._virtual import make_drop_command
-
-            return int(make_drop_command(args) or 0)
-        if args.command in STUDY_COMMANDS:
-            module, func = STUDY_COMMANDS[args.command].split(":")
-            return int(getattr(importlib.import_module(module), func)(args) or 0)
-        return _system_command(args.command, args)
-    except ConfigError as e:
-        print(f"kitejax: error: {e}", file=sys.stderr)
-        return 2
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        print(f"kitejax: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        restore()
+    guard = (
+        contextlib.nullcontext()
+        if args.command == "map-template"  # a single file, its own --force
+        else guard_outputs(force=bool(getattr(args, "force", False)))
+    )
+    with interrupt_handling(), warnings_once(), guard:
+        restore = None
+        try:
+            _, restore = configure_cache(args)
+            return _run(args)
+        except ValueError as e:  # ConfigError included
+            print(f"kitejax: error: {' '.join(str(e).split())}", file=sys.stderr)
+            return 2
+        except OSError as e:
+            print(f"kitejax: error: {_os_error_line(e)}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as e:
+            line = e.line if isinstance(e, Interrupted) else interrupted_line()
+            print(line, file=sys.stderr, flush=True)
+            return EXIT_INTERRUPTED
+        finally:
+            if restore is not None:
+                restore()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,6 +7,10 @@ declared on relative cost change, parameter change and the (scale-free) gradient
 together, or statistically on the Gauss-Newton decrement. An optax Adam loop serves
 fits with very many parameters.
 
+The best iterate of the running solver stage is kept host-side after every
+improvement ([`best_iterate`][]): an interrupted fit (Ctrl-C between or during steps)
+can still report it.
+
 Every solver step is one model evaluation (simulation with its Jacobian); the step
 memoises its accepted point, so the driver's evaluations at that point (convergence
 tests, noise re-estimation) are free, and the solver state's static part is cached
@@ -52,6 +56,40 @@ class _Outcome(NamedTuple):
     iterations: int
     evaluations: int
     gradient_cosine: float
+
+
+class BestIterate(NamedTuple):
+    """The best iterate of the latest solver stage: the unknowns' `names` and
+    physical `values`, the `cost` (0.5 chi-square with that stage's weights), the outer
+    iteration (`-1`: a growing-horizon stage) and the solver iteration."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    cost: float
+    outer: int
+    iteration: int
+
+
+_BEST: list = [None]
+
+
+def best_iterate() -> BestIterate | None:
+    """The best iterate of the latest solver stage (None before the first step)."""
+    return _BEST[0]
+
+
+def clear_best_iterate() -> None:
+    _BEST[0] = None
+
+
+def _note_best(lsq, theta, cost: float, outer: int, step: int) -> None:
+    """Keep the physical values of a new best iterate (host-side, a few array ops)."""
+    problem = getattr(lsq, "problem", None)
+    if problem is None:
+        return
+    values = np.asarray(problem.physical(jnp.asarray(theta)))
+    names = tuple(u.name for u in problem.unknowns)
+    _BEST[0] = BestIterate(names, values, float(cost), int(outer), int(step))
 
 
 _EVAL_MEMO: dict = {}
@@ -274,6 +312,7 @@ def run_optimistix(
         accepted, dstep = _record_step(loop, state, y, cost, step, outer, t_iter, say)
         if accepted and math.isfinite(cost) and cost < loop.best_cost:
             loop.best_theta, loop.best_cost = y, cost
+            _note_best(lsq, y, cost, outer, step)
         out = _early_decrement(loop, step, cost, accepted, check_start)
         out = out or _divergence(loop, step, cost, div)
         if out is not None:
@@ -473,6 +512,7 @@ def run_adam(
             return _Outcome(best_theta, "diverged", msg, step, step + 1, grad_cos)
         if cost < best_cost:
             best_theta, best_cost = theta, cost
+            _note_best(lsq, theta, cost, outer, step)
         if step and abs(prev - cost) < tol.cost_rtol * abs(prev):
             msg = f"relative cost change below {tol.cost_rtol:g} after {step} steps"
             return _Outcome(best_theta, "converged", msg, step, step + 1, grad_cos)
