@@ -97,6 +97,7 @@ def _command_line(args: argparse.Namespace) -> str:
     ]
     if args.t1 is not None:
         parts += ["--t1", repr(float(args.t1))]
+
     if args.sensors is not None:
         parts += ["--sensors", args.sensors]
     return shlex.join(parts)
@@ -164,6 +165,7 @@ def make_drop_command(args: argparse.Namespace) -> int:
         system_toml=system_text,
         command=command,
         description=os.path.basename(os.path.normpath(args.out)),
+        force=bool(getattr(args, "force", False)),
     )
     print(
         f"kitejax make-drop: wrote {args.out}/ (log.csv, map.toml, truth.json, "

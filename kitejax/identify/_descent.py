@@ -477,8 +477,9 @@ def write_descent_summary(
     os.makedirs(out_dir, exist_ok=True)
     paths = {"descent.json": os.path.join(out_dir, "descent.json")}
     atomic_write_text(paths["descent.json"], json.dumps(summary, indent=2) + "\n")
-    for n in notes:
-        print(f"note: {n}")
+    for n in notes:  # the identify: ones are the parameter table's warning lines
+        if not n.startswith("identify: "):
+            print(f"note: {n}")
     L, s = landing["nominal"], landing["std"]
     print(f"landing: t = {L['t']:.1f} +- {s['t']:.1f} s, north {L['north']:.0f} +- "
           f"{s['north']:.0f} m, east {L['east']:.0f} +- {s['east']:.0f} m, sink rate "

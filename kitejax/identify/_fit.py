@@ -462,7 +462,7 @@ def _prepare(system, records, free, ties, free_initial: bool, opts, say) -> _Pre
         system = _equation_error_system(system, rs, free, say)
     resolved = resolve_parameters(system, records, free, measurements=rs.measurements)
     links, notes = resolve_ties(system, resolved, ties)
-    notes += initial_state_warnings(system, rs, free=free_initial)
+    notes += initial_state_warnings(system, rs, free=free_initial, resolved=resolved)
     return _Prepared(system, rs, free, resolved, links, notes)
 
 

@@ -440,21 +440,46 @@ _START_CHECKS = {
 }
 
 
+def _free_states(resolved, n_records: int) -> list[list[int]]:
+    """Per record, the state indices freed by name (`y0[i]`, `y0.<alias>`)."""
+    out: list[list[int]] = [[] for _ in range(n_records)]
+    for _, kind, k, ref, _ in resolved or ():
+        if kind == "y0":
+            out[k].append(int(ref))
+    return out
+
+
+def _absorbed(meas, system, t, y0, controls, idx) -> bool:
+    """Whether the free initial-state entries `idx` can move the measurement in every
+    direction (its Jacobian in them has full row rank): then the fit removes the
+    offset itself."""
+    if not idx:
+        return False
+    J = np.asarray(jax.jacfwd(lambda y: meas(system, t, y, controls))(y0))
+    J = J.reshape(-1, J.shape[-1])[:, idx]
+    return int(np.linalg.matrix_rank(J)) >= J.shape[0]
+
+
 def initial_state_warnings(
-    system: AbstractSystem, rs: _RecordSet, free: bool = False
+    system: AbstractSystem, rs: _RecordSet, free: bool = False, resolved=None
 ) -> list[str]:
     """Stage: compare every record's initial state with its log's first GNSS samples.
 
     The position and velocity the measurement models predict from `y0` at the start
     are compared with the first valid sample within 1 s of it.
 
-    **Arguments:** the system (at the start values), the `_RecordSet`, and whether the
-    fit frees the initial state anyway.
+    **Arguments:** the system (at the start values), the `_RecordSet`, whether the
+    fit frees the whole initial state anyway, and the resolved free names (output of
+    `resolve_parameters`; the free `y0` entries).
 
     **Returns:** one message per record and quantity where the two differ by more
-    than 3 noise standard deviations (and at least 1 m or 0.5 m/s).
+    than 3 noise standard deviations (and at least 1 m or 0.5 m/s), unless the
+    fit frees the entries of the initial state that determine that quantity.
     """
     out = []
+    if free:
+        return out
+    freed = _free_states(resolved, len(rs.records))
     for k, (r, names) in enumerate(zip(rs.records, rs.channel_names, strict=True)):
         for nm in names:
             ch = r.log[nm]
@@ -473,12 +498,13 @@ def initial_state_warnings(
             sig = 0.0 if ch.sigma is None else float(np.linalg.norm(ch.sigma))
             if ch.markov_sigma is not None:
                 sig = math.hypot(sig, float(np.linalg.norm(ch.markov_sigma)))
-            if off > max(3.0 * sig, floor):
+            if off > max(3.0 * sig, floor) and not _absorbed(
+                meas, system, tm[i], rs.y0s[k], r.controls, freed[k]
+            ):
                 out.append(
                     f"record {k}: the initial {what} is {off:.3g} {unit} from the "
                     f"log's first {nm!r} sample (t = {tm[i]:.6g} s; noise {sig:.3g} "
-                    f"{unit}): "
-                    + ("the fit frees it" if free else "check y0 or free_initial=True")
+                    f"{unit}): check y0 or free_initial=True"
                 )
     return out
 

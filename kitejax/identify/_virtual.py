@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._atomic import atomic_write_text
+from .._atomic import MANIFEST, OutputFolder, atomic_write_text, guard_outputs
 from .._toml import Section, TomlDoc, load_toml, loads_toml
 from ..analysis._simulate import simulate
 from ..logs._channel_map import channel_map_from_text, read_csv_text
@@ -701,9 +701,29 @@ def _truth_dict(system, y0, t0, t1, seed, suite, records, truth: _Truth, **info)
     }
 
 
-def _write_folder(out_dir, system_toml, map_text, truth, csv_text, log) -> None:
-    """Write the virtual drop's files (each atomically) and note the truth file."""
+_FOLDER_FILES = ("log.csv", "map.toml", "truth.json", "system.toml", "README.md")
+
+
+def _write_folder(out_dir, system_toml, map_text, truth, csv_text, log, force) -> None:
+    """Write the virtual drop's files (each atomically) and note the truth file.
+
+    A file there that kitejax did not write (see `kitejax._atomic.OutputFolder`) is
+    not replaced unless `force`: all are checked before the first is written."""
+    names = [n for n in _FOLDER_FILES if system_toml is not None or n != "system.toml"]
+    theirs = OutputFolder(out_dir, force=force).foreign(names)
+    if theirs:
+        raise FileExistsError(
+            f"refusing to overwrite {', '.join(theirs)} in {out_dir!r}: kitejax did not "
+            f"write them (not in its {MANIFEST}, or changed since); choose another "
+            f"folder or pass force=True (kitejax make-drop --force)"
+        )
     os.makedirs(out_dir, exist_ok=True)
+    with guard_outputs(force=force):
+        _write_files(out_dir, system_toml, map_text, truth, csv_text, log)
+    log.meta["truth"] = os.path.join(out_dir, "truth.json")
+
+
+def _write_files(out_dir, system_toml, map_text, truth, csv_text, log) -> None:
     if system_toml is not None:
         atomic_write_text(os.path.join(out_dir, "system.toml"), system_toml)
     atomic_write_text(os.path.join(out_dir, "map.toml"), map_text)
@@ -712,7 +732,6 @@ def _write_folder(out_dir, system_toml, map_text, truth, csv_text, log) -> None:
     )
     atomic_write_text(os.path.join(out_dir, "log.csv"), csv_text)
     atomic_write_text(os.path.join(out_dir, "README.md"), _readme(truth, log))
-    log.meta["truth"] = os.path.join(out_dir, "truth.json")
 
 
 def make_virtual_log(
@@ -731,6 +750,7 @@ def make_virtual_log(
     rtol: float = 1e-9,
     atol: float = 1e-11,
     keep_clean: bool = False,
+    force: bool = False,
 ) -> tuple[FlightLog, dict[str, Any]]:
     """Simulate a system and record it with virtual sensors.
 
@@ -743,7 +763,11 @@ def make_virtual_log(
     - `controls`: an `AbstractControl` or `None`.
     - `seed`: the noise seed (int >= 0).
     - `out_dir`: if given, write `log.csv`, `map.toml`, `truth.json`, `system.toml`
-      (when `system_toml` is given) and `README.md` there (each atomically).
+      (when `system_toml` is given) and `README.md` there (each atomically), and
+      list them in the folder's manifest `.kitejax-manifest.json`. A file of those
+      names that kitejax did not write there (not in the manifest, or changed since)
+      is never replaced: `FileExistsError` before anything is written.
+    - `force`: replace such files too.
     - `command`: the command that regenerates the folder (for its README).
     - `rtol`, `atol`: integration tolerances of the truth simulation.
     - `keep_clean`: also return (not write) the noise-free measurements as
@@ -793,7 +817,7 @@ def make_virtual_log(
         cmap = replace(cmap, path=os.path.join(out_dir, "map.toml"))
     log = read_csv_text(csv_text, src, cmap)
     if out_dir is not None:
-        _write_folder(out_dir, system_toml, map_text, truth, csv_text, log)
+        _write_folder(out_dir, system_toml, map_text, truth, csv_text, log, force)
     if keep_clean:
         truth["clean"] = {
             spec.name: (rec.t_model, rec.clean)
