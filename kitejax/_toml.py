@@ -252,4 +252,8 @@ def load_toml(path: str | os.PathLike) -> TomlDoc:
             text = f.read()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read file: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})"
+        ) from None
     return loads_toml(text, path)

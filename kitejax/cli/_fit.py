@@ -223,6 +223,11 @@ def load_log_arg(log_path, map_path=None):
     """(log, map path) of a LOG argument: a CSV or a virtual drop-test folder; the map
     is found beside the log when `map_path` is None."""
     log_path = os.fspath(log_path)
+    if os.path.isdir(log_path) and not os.path.isfile(os.path.join(log_path, "log.csv")):
+        raise FileNotFoundError(
+            f"flight log {log_path!r} is a folder without a log.csv: give the CSV "
+            f"file, or a virtual drop-test folder (log.csv + map.toml)"
+        )
     if map_path is None:
         csv = os.path.join(log_path, "log.csv") if os.path.isdir(log_path) else log_path
         if not os.path.exists(csv):
@@ -509,8 +514,25 @@ def _fit_records(args, system, doc, table, log_paths, loaded) -> _Records:
     return _Records(system, records, held, inputs, descent)
 
 
-def _fit_ties(args, system) -> tuple:
+def _check_tie_conflicts(args, specs) -> None:
+    """A `--tie` makes its terms follow the driver: a term that is also free is a
+    contradiction (bad input), not a tie to break."""
+    free = {s.name for s in specs}
+    for text in getattr(args, "tie", None) or ():
+        driver, terms = parse_tie(text)
+        both = sorted(n for n in terms if n != driver and n in free)
+        if both:
+            raise ValueError(
+                f"--tie {text!r} fixes {', '.join(both)} to follow {driver}, but "
+                f"{'it is' if len(both) == 1 else 'they are'} also free: drop "
+                f"{'it' if len(both) == 1 else 'them'} from the free names or drop "
+                f"the --tie"
+            )
+
+
+def _fit_ties(args, system, specs=()) -> tuple:
     """The `--ties/--untie/--tie` options resolved (notes printed to stderr)."""
+    _check_tie_conflicts(args, specs)
     ties, tie_notes = ties_option(
         system,
         getattr(args, "ties", None) or "preset",
@@ -658,7 +680,7 @@ def fit_command(args: argparse.Namespace) -> int:
         args, system, doc, table, log_paths, loaded
     )
     quiet = bool(getattr(args, "quiet", False))
-    ties = _fit_ties(args, system)
+    ties = _fit_ties(args, system, specs)
     if not quiet:
         log = records[0].log
         print(

@@ -141,6 +141,10 @@ def make_drop_command(args: argparse.Namespace) -> int:
         t1 = t1_override
     if args.t1 is not None:
         t1 = float(args.t1)
+        if not (math.isfinite(t1) and t1 > t0):
+            raise ValueError(
+                f"--t1 must be a time after the start t0 = {t0:g} s, got {t1}"
+            )
     if t1 is None or not math.isfinite(t1) or not t1 > t0:
         raise ValueError(
             f"end time: give --t1 (> {t0}) or a [simulation] t1 in {args.system}; "

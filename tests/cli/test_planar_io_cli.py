@@ -175,7 +175,11 @@ def test_cli_simulate_writes_csv_and_png(tmp_path, capsys):
     (out_dir / "case_history.csv").unlink()
     (out_dir / "case_history.csv").symlink_to(src)
     assert main(["simulate", str(src), "--out", str(out_dir), "--no-plot"]) == 2
-    assert "refusing to overwrite" in capsys.readouterr().err
+    assert "case_history.csv, which kitejax did not write" in capsys.readouterr().err
+    # --force replaces the user's files, never an input.
+    argv = ["simulate", str(src), "--out", str(out_dir), "--no-plot", "--force"]
+    assert main(argv) == 2
+    assert "refusing to overwrite input file" in capsys.readouterr().err
     assert src.read_text().startswith("[system]")
 
 
