@@ -449,15 +449,25 @@ def _free_states(resolved, n_records: int) -> list[list[int]]:
     return out
 
 
-def _absorbed(meas, system, t, y0, controls, idx) -> bool:
-    """Whether the free initial-state entries `idx` can move the measurement in every
-    direction (its Jacobian in them has full row rank): then the fit removes the
-    offset itself."""
+def _absorbed(meas, system, t, y0, controls, m0, idx) -> bool:
+    """Whether the free initial-state entries `idx` can move the measurement (`m0` at
+    `y0`) in every direction: its sensitivity to them (central differences, the
+    measurement's own evaluation) has full row rank, so the fit removes the offset."""
     if not idx:
         return False
-    J = np.asarray(jax.jacfwd(lambda y: meas(system, t, y, controls))(y0))
-    J = J.reshape(-1, J.shape[-1])[:, idx]
-    return int(np.linalg.matrix_rank(J)) >= J.shape[0]
+    y = np.asarray(y0, dtype=float)
+    cols = []
+    for i in idx:
+        h = 1e-4 * max(1.0, abs(float(y[i])))
+        yp = y.copy()
+        yp[i] += h
+        mp = np.asarray(meas(system, t, jnp.asarray(yp), controls))
+        cols.append((mp - m0).reshape(-1) / h)
+    S = np.stack(cols, axis=1)
+    return (
+        int(np.linalg.matrix_rank(S, tol=1e-6 * max(np.abs(S).max(), 1e-300)))
+        >= S.shape[0]
+    )
 
 
 def initial_state_warnings(
@@ -499,7 +509,7 @@ def initial_state_warnings(
             if ch.markov_sigma is not None:
                 sig = math.hypot(sig, float(np.linalg.norm(ch.markov_sigma)))
             if off > max(3.0 * sig, floor) and not _absorbed(
-                meas, system, tm[i], rs.y0s[k], r.controls, freed[k]
+                meas, system, tm[i], rs.y0s[k], r.controls, m, freed[k]
             ):
                 out.append(
                     f"record {k}: the initial {what} is {off:.3g} {unit} from the "
