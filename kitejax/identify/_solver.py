@@ -70,12 +70,19 @@ class BestIterate(NamedTuple):
     iteration: int
 
 
-_BEST: list = [None]
+_BEST: list = [None]  # (lsq, scaled theta, cost, outer, step) of the latest best
 
 
 def best_iterate() -> BestIterate | None:
     """The best iterate of the latest solver stage (None before the first step)."""
-    return _BEST[0]
+    raw = _BEST[0]
+    if raw is None:
+        return None
+    lsq, theta, cost, outer, step = raw
+    problem = lsq.problem
+    values = np.asarray(problem.physical(jnp.asarray(theta)))
+    names = tuple(u.name for u in problem.unknowns)
+    return BestIterate(names, values, cost, outer, step)
 
 
 def clear_best_iterate() -> None:
@@ -83,13 +90,10 @@ def clear_best_iterate() -> None:
 
 
 def _note_best(lsq, theta, cost: float, outer: int, step: int) -> None:
-    """Keep the physical values of a new best iterate (host-side, a few array ops)."""
-    problem = getattr(lsq, "problem", None)
-    if problem is None:
-        return
-    values = np.asarray(problem.physical(jnp.asarray(theta)))
-    names = tuple(u.name for u in problem.unknowns)
-    _BEST[0] = BestIterate(names, values, float(cost), int(outer), int(step))
+    """Keep a new best iterate (host-side; its physical values are computed when
+    asked for)."""
+    if getattr(lsq, "problem", None) is not None:
+        _BEST[0] = (lsq, np.asarray(theta), float(cost), int(outer), int(step))
 
 
 _EVAL_MEMO: dict = {}
@@ -309,10 +313,15 @@ def run_optimistix(
         y, state, cost = _solver_step(solver, lsq, y, w, options, state)
         loop.n_eval += 1
         cost = float(cost)
-        accepted, dstep = _record_step(loop, state, y, cost, step, outer, t_iter, say)
+        accepted, dstep = _record_step(loop, state, y, cost, step, outer, t_iter)
         if accepted and math.isfinite(cost) and cost < loop.best_cost:
             loop.best_theta, loop.best_cost = y, cost
             _note_best(lsq, y, cost, outer, step)
+        if accepted:  # (after keeping the best: a Ctrl-C at the line finds it)
+            say(
+                f"  outer {outer} iter {step:3d}  cost {cost:.8e}  step {dstep:.3e}"
+                + ("" if step else "  (start)")
+            )
         out = _early_decrement(loop, step, cost, accepted, check_start)
         out = out or _divergence(loop, step, cost, div)
         if out is not None:
@@ -335,8 +344,9 @@ def run_optimistix(
     )
 
 
-def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter, say):
-    """Log one solver step; returns (accepted, largest scaled step)."""
+def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter):
+    """Record one solver step in the history; returns (accepted, largest scaled
+    step)."""
     accepted = int(state.num_steps_since_acceptance) == 0
     y_np = np.asarray(y)
     dstep = float(np.max(np.abs(y_np - loop.prev_theta))) if step else float("nan")
@@ -355,11 +365,6 @@ def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter, say):
             time=time.perf_counter() - t_iter,
         )
     )
-    if accepted:
-        say(
-            f"  outer {outer} iter {step:3d}  cost {cost:.8e}  step {dstep:.3e}"
-            + ("" if step else "  (start)")
-        )
     return accepted, dstep
 
 
@@ -500,6 +505,9 @@ def run_adam(
         new_theta, opt_state, cost, g = _adam_step(lsq, theta, w, opt_state, optimiser)
         cost = float(cost)
         history.append(dict(outer=outer, step=step, cost=cost, accepted=True))
+        if math.isfinite(cost) and cost < best_cost:
+            best_theta, best_cost = theta, cost
+            _note_best(lsq, theta, cost, outer, step)
         if step % 10 == 0:
             say(f"  outer {outer} adam {step:4d}  cost {cost:.8e}")
         if not math.isfinite(cost) or (
@@ -510,9 +518,6 @@ def run_adam(
                 f"(best {best_cost:.6e}); stopped and kept the best iterate"
             )
             return _Outcome(best_theta, "diverged", msg, step, step + 1, grad_cos)
-        if cost < best_cost:
-            best_theta, best_cost = theta, cost
-            _note_best(lsq, theta, cost, outer, step)
         if step and abs(prev - cost) < tol.cost_rtol * abs(prev):
             msg = f"relative cost change below {tol.cost_rtol:g} after {step} steps"
             return _Outcome(best_theta, "converged", msg, step, step + 1, grad_cos)

@@ -549,7 +549,6 @@ def _interrupt_after(proc, marker: str, timeout=400.0):
     return time.monotonic() - t0, "".join(lines) + rest
 
 
-@pytest.mark.slow
 def test_ctrl_c_during_the_iterations_keeps_the_best_iterate(tmp_path):
     """Ctrl-C after the first iteration: exit 130 within a few seconds, one line, and
     the best iterate so far in the file it names."""
@@ -573,7 +572,6 @@ def test_ctrl_c_during_the_iterations_keeps_the_best_iterate(tmp_path):
     assert not (out / "fit.json").exists()
 
 
-@pytest.mark.slow
 def test_ctrl_c_during_the_compilation_even_with_sigint_ignored(tmp_path, tiny_fit_system):
     """Ctrl-C while XLA compiles (the main thread is inside the compiler, where Python
     cannot raise KeyboardInterrupt): one line and exit 130 within a few seconds, also
