@@ -91,8 +91,7 @@ def rescue(fn: Callable[[], str | None]):
 
 def interrupted_line() -> str:
     """The line for a Ctrl-C handled by the main thread (runs the rescues)."""
-    notes = run_rescues()
-    return _finish_line(notes or ["nothing written"])
+    return _finish_line(run_rescues())
 
 
 def _hard_exit(line: str) -> None:
@@ -126,8 +125,7 @@ def _watch(st: _State, rfd: int, stop: threading.Event) -> None:
                 return
             _hard_exit(_finish_line(["stopped (the command did not end in time)"]))
         # the main thread is inside compiled code (a compilation, a solver step)
-        notes = run_rescues()
-        _hard_exit(_finish_line(notes or ["nothing written"]))
+        _hard_exit(_finish_line(run_rescues()))
 
 
 def _on_sigint(signum, frame) -> None:

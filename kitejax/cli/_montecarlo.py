@@ -163,6 +163,7 @@ def montecarlo_command(args) -> int:
     summary = summarise_montecarlo(res)
     summary = {"system": case.name, "file": os.path.abspath(cfg.path),
                "t1": case.t1, **summary}  # fmt: skip
+    _print_table(summary)  # the result first, then the files
     write_members_csv(files["members.csv"], res)
     atomic_write_text(files["summary.json"],
                       json.dumps(summary, indent=2, allow_nan=False) + "\n")  # fmt: skip
@@ -170,6 +171,5 @@ def montecarlo_command(args) -> int:
         if summary.get("footprint", {}).get("points", 0) > 0:
             plot_footprint(files["footprint.png"], res, summary)
         plot_histograms(files["histograms.png"], res)
-    _print_table(summary)
     print(f"wrote {out}")
     return 0

@@ -161,9 +161,9 @@ def predict_command(args: argparse.Namespace) -> int:
         stem = os.path.splitext(os.path.basename(os.path.normpath(args.log)))[0]
         out = os.path.join("out", f"predict_{stem}")
     inputs = {"log": log.source, "map": map_path, "system": args.system, "fit": args.fit}
-    paths = write_validation(val, out, inputs=inputs, plots=not args.no_plot)
-    print(val.table())
+    print(val.table())  # the result first, then the files
     print(f"initial state: {initial}; calibration: {', '.join(val.calibrated) or 'none'}")
+    paths = write_validation(val, out, inputs=inputs, plots=not args.no_plot)
     print(f"wrote {', '.join(sorted(paths.values()))}")
     return 0 if val.success else 1
 

@@ -188,6 +188,7 @@ def sensitivity_command(args) -> int:
         out["tornado"] = _tornado_block(cfg, case, progress)
     if n >= 2:
         out["sobol"] = _sobol_block(cfg, case, n, seed, progress)
+    _print(out, cfg)  # the result first, then the files
     atomic_write_text(files["sensitivity.json"],
                       json.dumps(out, indent=2, allow_nan=False) + "\n")  # fmt: skip
     if not args.no_plot:
@@ -195,7 +196,6 @@ def sensitivity_command(args) -> int:
             plot_tornado(files["tornado.png"], cfg, out["tornado"], out.get("local"))
         if "sobol" in out:
             plot_sobol(files["sobol.png"], cfg, out["sobol"])
-    _print(out, cfg)
     print(f"wrote {args.out}")
     return 0
 
