@@ -496,6 +496,13 @@ def _fit_records(args, system, doc, table, log_paths, loaded) -> _Records:
         else:
             if table.get("t0") is not None or table.get("t1") is not None:
                 log = window_log(log, table.get("t0"), table.get("t1"), log_path)
+                empty = [c for c in table.get("channels") or () if c not in log]
+                if empty:
+                    raise ValueError(
+                        f"[fit] channels {empty} of {args.system} have no samples in "
+                        f"the fit window [{table.get('t0')}, {table.get('t1')}] s of "
+                        f"{log.source or log_path}"
+                    )
             y0, t0, t1, controls = record_start(system, doc, table, log, args.system)
             rec = FitRecord(
                 log=log,

@@ -175,6 +175,11 @@ def c_channels_missing(t):
     return _fit(t, system=_fit_table(t, 'channels = ["gps", "gyro"]'))
 
 
+def c_channel_empty_in_window(t):
+    return _fit(t, "--t0", "0.01", "--t1", "0.04",
+                system=_fit_table(t, 'channels = ["gyro", "baro"]'))  # fmt: skip
+
+
 def c_t0_after_log(t):
     return _fit(t, "--t0", "500")
 
@@ -343,6 +348,8 @@ CASES = [
     ("--untie of no tie", c_untie_unknown, 2, "--untie 'lambda_99': unknown tie"),
     ("[fit] channels the map lacks", c_channels_missing, 2,
      "[fit] channels names ['gps'], which the log"),
+    ("[fit] channel empty in the window", c_channel_empty_in_window, 2,
+     "channels ['baro'] of"),
     ("--t0 after the log", c_t0_after_log, 2,
      "the fit window [500, inf] s holds no samples"),
     ("--t1 before --t0", c_t1_before_t0, 2, "needs t1 > t0, got t0 = 5, t1 = 2"),
