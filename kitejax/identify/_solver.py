@@ -70,30 +70,44 @@ class BestIterate(NamedTuple):
     iteration: int
 
 
-_BEST: list = [None]  # (lsq, scaled theta, cost, outer, step) of the latest best
+_BEST: list = [None]  # the BestIterate of the latest stage
 
 
 def best_iterate() -> BestIterate | None:
     """The best iterate of the latest solver stage (None before the first step)."""
-    raw = _BEST[0]
-    if raw is None:
-        return None
-    lsq, theta, cost, outer, step = raw
-    problem = lsq.problem
-    values = np.asarray(problem.physical(jnp.asarray(theta)))
-    names = tuple(u.name for u in problem.unknowns)
-    return BestIterate(names, values, cost, outer, step)
+    return _BEST[0]
 
 
 def clear_best_iterate() -> None:
     _BEST[0] = None
 
 
+def physical_host(problem, theta) -> np.ndarray:
+    """`problem.physical(theta)` in numpy, on the host: no device work, so that it
+    can run while the device is busy (a Ctrl-C during a long solver step)."""
+    a, b = np.asarray(problem.tr_a), np.asarray(problem.tr_b)
+    th = np.asarray(theta, dtype=float)
+    out = np.empty(len(problem.unknowns))
+    for i, u in enumerate(problem.unknowns):
+        if u.transform == "log":
+            out[i] = b[i] + a[i] * np.exp(th[i])
+        elif u.transform == "upperlog":
+            out[i] = b[i] - a[i] * np.exp(th[i])
+        elif u.transform == "logistic":
+            out[i] = b[i] + a[i] / (1.0 + np.exp(-th[i]))
+        else:
+            out[i] = a[i] * th[i]
+    return out
+
+
 def _note_best(lsq, theta, cost: float, outer: int, step: int) -> None:
-    """Keep a new best iterate (host-side; its physical values are computed when
-    asked for)."""
-    if getattr(lsq, "problem", None) is not None:
-        _BEST[0] = (lsq, np.asarray(theta), float(cost), int(outer), int(step))
+    """Keep a new best iterate with its physical values (host-side numpy)."""
+    problem = getattr(lsq, "problem", None)
+    if problem is None:
+        return
+    values = physical_host(problem, theta)
+    names = tuple(u.name for u in problem.unknowns)
+    _BEST[0] = BestIterate(names, values, float(cost), int(outer), int(step))
 
 
 _EVAL_MEMO: dict = {}

@@ -265,7 +265,9 @@ def c_map_is_folder(t):
 
 
 def c_map_bad_kind(t):
-    text = (DROP / "map.toml").read_text().replace('kind = "angular_rate"', 'kind = "gyr"')
+    text = (
+        (DROP / "map.toml").read_text().replace('kind = "angular_rate"', 'kind = "gyr"')
+    )
     return _fit(t, log=_drop_copy(t, map_text=text))
 
 
@@ -440,7 +442,9 @@ def test_warnings_are_one_line_each_once_without_source_paths(capsys):
         warnings.warn("the initial position is 209 m from the log", UserWarning)
         warnings.warn("another", RuntimeWarning)
     err = capsys.readouterr().err
-    assert err == "warning: the initial position is 209 m from the log\nwarning: another\n"
+    assert (
+        err == "warning: the initial position is 209 m from the log\nwarning: another\n"
+    )
 
 
 # -- real runs --------------------------------------------------------------------------
@@ -579,7 +583,9 @@ def test_ctrl_c_during_the_iterations_keeps_the_best_iterate(tmp_path):
     assert not (out / "fit.json").exists()
 
 
-def test_ctrl_c_during_the_compilation_even_with_sigint_ignored(tmp_path, tiny_fit_system):
+def test_ctrl_c_during_the_compilation_even_with_sigint_ignored(
+    tmp_path, tiny_fit_system
+):
     """Ctrl-C while XLA compiles (the main thread is inside the compiler, where Python
     cannot raise KeyboardInterrupt): one line and exit 130 within a few seconds, also
     for a process started with SIGINT ignored."""
@@ -661,3 +667,25 @@ def test_initial_state_note_only_when_the_position_is_fixed():
     assert notes(["lambda_22", "y0.x_N", "y0.y_E", "y0.z_D"]) == []
     assert len(notes(["lambda_22", "y0.z_D"])) == 1  # one entry cannot absorb it
     assert initial_state_warnings(system, rs, free=True) == []
+
+
+def test_best_iterate_values_are_computed_on_the_host_like_the_problem():
+    """The best iterate kept for Ctrl-C is converted with numpy (no device work while
+    a step runs): the same values as the fit problem's own transform."""
+    import types
+
+    import jax.numpy as jnp
+
+    from kitejax.identify._problem import _Problem
+    from kitejax.identify._solver import physical_host
+
+    kinds = ["log", "upperlog", "logistic", "none"]
+    fake = types.SimpleNamespace(
+        unknowns=tuple(types.SimpleNamespace(transform=k, name=k) for k in kinds),
+        tr_a=jnp.array([2.0, 0.5, 3.0, 1.5]),
+        tr_b=jnp.array([0.1, 4.0, -1.0, 0.0]),
+    )
+    theta = np.array([0.3, -0.7, 1.2, -2.0])
+    want = np.asarray(_Problem.physical(fake, jnp.asarray(theta)))
+    np.testing.assert_allclose(physical_host(fake, theta), want, rtol=1e-14)
+    np.testing.assert_allclose(want[0], 0.1 + 2.0 * np.exp(0.3))  # independent value
