@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
 import signal
 import subprocess
 import sys
@@ -438,9 +437,9 @@ def test_the_corpus_is_large_enough():
 # -- warnings ---------------------------------------------------------------------------
 def test_warnings_are_one_line_each_once_without_source_paths(capsys):
     with warnings_once():
-        warnings.warn("the initial position is\n  209 m from the log", UserWarning)
-        warnings.warn("the initial position is 209 m from the log", UserWarning)
-        warnings.warn("another", RuntimeWarning)
+        warnings.warn("the initial position is\n  209 m from the log", stacklevel=1)
+        warnings.warn("the initial position is 209 m from the log", stacklevel=1)
+        warnings.warn("another", RuntimeWarning, stacklevel=1)
     err = capsys.readouterr().err
     assert (
         err == "warning: the initial position is 209 m from the log\nwarning: another\n"
