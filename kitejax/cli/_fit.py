@@ -655,13 +655,13 @@ def _run_fit(system, records, specs, table, args, ties, quiet, out):
 
 
 def _reissue(caught, shown) -> None:
-    """Warn again (through the command line's printer) what `caught` recorded, less
-    the texts in `shown` (the parameter table prints those)."""
+    """Show (through the command line's printer) what `caught` recorded, less the
+    texts in `shown` (the parameter table prints those)."""
     import warnings
 
     for w in caught:
         if str(w.message) not in shown:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
 def fit_command(args: argparse.Namespace) -> int:

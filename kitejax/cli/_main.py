@@ -279,8 +279,7 @@ def warnings_once():
         seen.add(text)
         print(f"warning: {text}", file=sys.stderr, flush=True)
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
+    with warnings.catch_warnings():  # the filters stay (library deprecations hidden)
         warnings.showwarning = show
         yield
 

@@ -436,7 +436,8 @@ def test_the_corpus_is_large_enough():
 
 # -- warnings ---------------------------------------------------------------------------
 def test_warnings_are_one_line_each_once_without_source_paths(capsys):
-    with warnings_once():
+    with warnings.catch_warnings(), warnings_once():
+        warnings.simplefilter("default")  # as in a plain Python process
         warnings.warn("the initial position is\n  209 m from the log", stacklevel=1)
         warnings.warn("the initial position is 209 m from the log", stacklevel=1)
         warnings.warn("another", RuntimeWarning, stacklevel=1)
