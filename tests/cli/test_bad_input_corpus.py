@@ -689,3 +689,29 @@ def test_best_iterate_values_are_computed_on_the_host_like_the_problem():
     want = np.asarray(_Problem.physical(fake, jnp.asarray(theta)))
     np.testing.assert_allclose(physical_host(fake, theta), want, rtol=1e-14)
     np.testing.assert_allclose(want[0], 0.1 + 2.0 * np.exp(0.3))  # independent value
+
+
+def test_a_fits_warnings_are_printed_once(monkeypatch, capsys):
+    """A warning the fit raises and also reports in its result is printed once (in
+    the parameter table, not again on stderr); one it does not report is printed on
+    stderr, once, as `warning: <text>`."""
+    import argparse
+    import types
+
+    import kitejax.identify._fit as fit_module
+    from kitejax.cli._fit import _run_fit
+
+    reported = "record 0: the initial position is 209 m from the log's first sample"
+
+    def fake_fit(*a, **kw):
+        warnings.warn(reported, fit_module.FitWarning, stacklevel=1)
+        warnings.warn("a numerical note", RuntimeWarning, stacklevel=1)
+        warnings.warn("a numerical note", RuntimeWarning, stacklevel=1)
+        return types.SimpleNamespace(warnings=[reported], uncertainty=None)
+
+    monkeypatch.setattr(fit_module, "fit", fake_fit)
+    with warnings.catch_warnings(), warnings_once():
+        warnings.simplefilter("default")
+        res = _run_fit(None, [None], [], {}, argparse.Namespace(), None, True, "out")
+    assert res.warnings == [reported]
+    assert capsys.readouterr().err == "warning: a numerical note\n"
