@@ -285,16 +285,27 @@ def warnings_once():
 
 
 def main(argv: list[str] | None = None) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from .._atomic import guard_outputs
     from ._interrupt import (
         EXIT_INTERRUPTED,
         Interrupted,
         interrupt_handling,
         interrupted_line,
     )
+
+    with interrupt_handling():
+        try:
+            return _main(argv)
+        except KeyboardInterrupt as e:
+            line = e.line if isinstance(e, Interrupted) else interrupted_line()
+            print(line, file=sys.stderr, flush=True)
+            return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str] | None) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .._atomic import guard_outputs
 
     args = _build_parser().parse_args(argv)
     from ._cache import configure_cache
@@ -304,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "map-template"  # a single file, its own --force
         else guard_outputs(force=bool(getattr(args, "force", False)))
     )
-    with interrupt_handling(), warnings_once(), guard:
+    with warnings_once(), guard:
         restore = None
         try:
             _, restore = configure_cache(args)
@@ -315,10 +326,6 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as e:
             print(f"kitejax: error: {_os_error_line(e)}", file=sys.stderr)
             return 2
-        except KeyboardInterrupt as e:
-            line = e.line if isinstance(e, Interrupted) else interrupted_line()
-            print(line, file=sys.stderr, flush=True)
-            return EXIT_INTERRUPTED
         finally:
             if restore is not None:
                 restore()
