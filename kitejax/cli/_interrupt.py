@@ -22,7 +22,13 @@ import threading
 import time
 from collections.abc import Callable
 
-__all__ = ["EXIT_INTERRUPTED", "Interrupted", "interrupt_handling", "rescue"]
+__all__ = [
+    "EXIT_INTERRUPTED",
+    "Interrupted",
+    "hard_exit",
+    "interrupt_handling",
+    "rescue",
+]
 
 EXIT_INTERRUPTED = 130
 GRACE_S = 1.5  # the main thread's time to react before the watcher ends the process
@@ -94,7 +100,9 @@ def interrupted_line() -> str:
     return _finish_line(run_rescues())
 
 
-def _hard_exit(line: str) -> None:
+def hard_exit(line: str) -> None:
+    """Print `line` on stderr and end the process at once with exit code 130 (no
+    interpreter shutdown, which would wait for device work in flight)."""
     with contextlib.suppress(Exception):
         sys.stdout.flush()
     with contextlib.suppress(Exception):
@@ -123,9 +131,9 @@ def _watch(st: _State, rfd: int, stop: threading.Event) -> None:
         if st.handled.is_set():  # the main thread handles it: let it finish
             if stop.wait(UNWIND_S):
                 return
-            _hard_exit(_finish_line(["stopped (the command did not end in time)"]))
+            hard_exit(_finish_line(["stopped (the command did not end in time)"]))
         # the main thread is inside compiled code (a compilation, a solver step)
-        _hard_exit(_finish_line(run_rescues()))
+        hard_exit(_finish_line(run_rescues()))
 
 
 def _on_sigint(signum, frame) -> None:
@@ -133,7 +141,7 @@ def _on_sigint(signum, frame) -> None:
     st.count += 1
     st.handled.set()
     if st.count > 1:
-        _hard_exit(_finish_line(["stopped at once (second Ctrl-C)"]))
+        hard_exit(_finish_line(["stopped at once (second Ctrl-C)"]))
     raise KeyboardInterrupt
 
 

@@ -288,6 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     from ._interrupt import (
         EXIT_INTERRUPTED,
         Interrupted,
+        hard_exit,
         interrupt_handling,
         interrupted_line,
     )
@@ -297,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             return _main(argv)
         except KeyboardInterrupt as e:
             line = e.line if isinstance(e, Interrupted) else interrupted_line()
+            if argv is None:  # the program itself: do not wait for in-flight device
+                hard_exit(line)  # work (a dispatched solver step) at shutdown
             print(line, file=sys.stderr, flush=True)
             return EXIT_INTERRUPTED
 
