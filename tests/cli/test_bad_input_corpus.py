@@ -529,20 +529,13 @@ def test_write_failure_after_a_fit_prints_the_result_first(
 
 def _spawn(args, ignore_sigint=False):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-
-    def pre():
-        if ignore_sigint:  # as a background job of a non-interactive shell
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    return subprocess.Popen(
-        [sys.executable, "-m", "kitejax.cli", *map(str, args)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
+    cmd = [sys.executable, "-m", "kitejax.cli", *map(str, args)]
+    if ignore_sigint:  # as a background job of a non-interactive shell
+        cmd = ["/bin/sh", "-c", 'trap "" INT; exec "$0" "$@"', *cmd]
+    return subprocess.Popen(  # (no preexec_fn: a fork of this JAX process warns)
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         cwd=ROOT,
-        preexec_fn=pre,
-    )
+    )  # fmt: skip
 
 
 def _interrupt_after(proc, marker: str, timeout=400.0):
