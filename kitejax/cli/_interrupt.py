@@ -50,6 +50,7 @@ class _State:
         self.lock = threading.Lock()
         self.rescues: list[Callable[[], str | None]] = []
         self.done = False
+        self.exiting = threading.Event()  # the watcher ends the process
 
 
 _STATE: list[_State] = []
@@ -97,6 +98,8 @@ def rescue(fn: Callable[[], str | None]):
 
 def interrupted_line() -> str:
     """The line for a Ctrl-C handled by the main thread (runs the rescues)."""
+    if _STATE and _STATE[-1].exiting.is_set():  # the watcher prints and ends it
+        time.sleep(UNWIND_S)
     return _finish_line(run_rescues())
 
 
@@ -133,6 +136,7 @@ def _watch(st: _State, rfd: int, stop: threading.Event) -> None:
                 return
             hard_exit(_finish_line(["stopped (the command did not end in time)"]))
         # the main thread is inside compiled code (a compilation, a solver step)
+        st.exiting.set()
         hard_exit(_finish_line(run_rescues()))
 
 
