@@ -123,7 +123,9 @@ def test_sensor_config_errors(text, match):
 
 def test_files_written_and_read_back(virtual):
     out, suite, log, truth = virtual
-    assert sorted(os.listdir(out)) == ["README.md", "log.csv", "map.toml", "truth.json"]
+    assert sorted(os.listdir(out)) == [
+        ".kitejax-manifest.json", "README.md", "log.csv", "map.toml", "truth.json"
+    ]  # fmt: skip
     again = load_log(out)
     assert again.meta["truth"] == os.path.join(out, "truth.json")
     assert again.names() == log.names()
@@ -241,7 +243,8 @@ def test_make_drop_cli_regenerates_bit_exactly(tmp_path, repo_root, capsys):
             "--sensors", str(sensors)]  # fmt: skip
     assert main(argv) == 0
     first = {f: (out / f).read_bytes() for f in sorted(os.listdir(out))}
-    assert set(first) == {"README.md", "log.csv", "map.toml", "system.toml", "truth.json"}
+    assert set(first) == {".kitejax-manifest.json", "README.md", "log.csv", "map.toml",
+                          "system.toml", "truth.json"}  # fmt: skip
     assert main(argv) == 0
     second = {f: (out / f).read_bytes() for f in sorted(os.listdir(out))}
     assert first == second
