@@ -7,6 +7,10 @@ declared on relative cost change, parameter change and the (scale-free) gradient
 together, or statistically on the Gauss-Newton decrement. An optax Adam loop serves
 fits with very many parameters.
 
+The best iterate of the running solver stage is kept host-side after every
+improvement ([`best_iterate`][]): an interrupted fit (Ctrl-C between or during steps)
+can still report it.
+
 Every solver step is one model evaluation (simulation with its Jacobian); the step
 memoises its accepted point, so the driver's evaluations at that point (convergence
 tests, noise re-estimation) are free, and the solver state's static part is cached
@@ -52,6 +56,58 @@ class _Outcome(NamedTuple):
     iterations: int
     evaluations: int
     gradient_cosine: float
+
+
+class BestIterate(NamedTuple):
+    """The best iterate of the latest solver stage: the unknowns' `names` and
+    physical `values`, the `cost` (0.5 chi-square with that stage's weights), the outer
+    iteration (`-1`: a growing-horizon stage) and the solver iteration."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    cost: float
+    outer: int
+    iteration: int
+
+
+_BEST: list = [None]  # the BestIterate of the latest stage
+
+
+def best_iterate() -> BestIterate | None:
+    """The best iterate of the latest solver stage (None before the first step)."""
+    return _BEST[0]
+
+
+def clear_best_iterate() -> None:
+    _BEST[0] = None
+
+
+def physical_host(problem, theta) -> np.ndarray:
+    """`problem.physical(theta)` in numpy, on the host: no device work, so that it
+    can run while the device is busy (a Ctrl-C during a long solver step)."""
+    a, b = np.asarray(problem.tr_a), np.asarray(problem.tr_b)
+    th = np.asarray(theta, dtype=float)
+    out = np.empty(len(problem.unknowns))
+    for i, u in enumerate(problem.unknowns):
+        if u.transform == "log":
+            out[i] = b[i] + a[i] * np.exp(th[i])
+        elif u.transform == "upperlog":
+            out[i] = b[i] - a[i] * np.exp(th[i])
+        elif u.transform == "logistic":
+            out[i] = b[i] + a[i] / (1.0 + np.exp(-th[i]))
+        else:
+            out[i] = a[i] * th[i]
+    return out
+
+
+def _note_best(lsq, theta, cost: float, outer: int, step: int) -> None:
+    """Keep a new best iterate with its physical values (host-side numpy)."""
+    problem = getattr(lsq, "problem", None)
+    if problem is None:
+        return
+    values = physical_host(problem, theta)
+    names = tuple(u.name for u in problem.unknowns)
+    _BEST[0] = BestIterate(names, values, float(cost), int(outer), int(step))
 
 
 _EVAL_MEMO: dict = {}
@@ -271,9 +327,15 @@ def run_optimistix(
         y, state, cost = _solver_step(solver, lsq, y, w, options, state)
         loop.n_eval += 1
         cost = float(cost)
-        accepted, dstep = _record_step(loop, state, y, cost, step, outer, t_iter, say)
+        accepted, dstep = _record_step(loop, state, y, cost, step, outer, t_iter)
         if accepted and math.isfinite(cost) and cost < loop.best_cost:
             loop.best_theta, loop.best_cost = y, cost
+            _note_best(lsq, y, cost, outer, step)
+        if accepted:  # (after keeping the best: a Ctrl-C at the line finds it)
+            say(
+                f"  outer {outer} iter {step:3d}  cost {cost:.8e}  step {dstep:.3e}"
+                + ("" if step else "  (start)")
+            )
         out = _early_decrement(loop, step, cost, accepted, check_start)
         out = out or _divergence(loop, step, cost, div)
         if out is not None:
@@ -296,8 +358,9 @@ def run_optimistix(
     )
 
 
-def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter, say):
-    """Log one solver step; returns (accepted, largest scaled step)."""
+def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter):
+    """Record one solver step in the history; returns (accepted, largest scaled
+    step)."""
     accepted = int(state.num_steps_since_acceptance) == 0
     y_np = np.asarray(y)
     dstep = float(np.max(np.abs(y_np - loop.prev_theta))) if step else float("nan")
@@ -316,11 +379,6 @@ def _record_step(loop: _Loop, state, y, cost, step, outer, t_iter, say):
             time=time.perf_counter() - t_iter,
         )
     )
-    if accepted:
-        say(
-            f"  outer {outer} iter {step:3d}  cost {cost:.8e}  step {dstep:.3e}"
-            + ("" if step else "  (start)")
-        )
     return accepted, dstep
 
 
@@ -461,6 +519,9 @@ def run_adam(
         new_theta, opt_state, cost, g = _adam_step(lsq, theta, w, opt_state, optimiser)
         cost = float(cost)
         history.append(dict(outer=outer, step=step, cost=cost, accepted=True))
+        if math.isfinite(cost) and cost < best_cost:
+            best_theta, best_cost = theta, cost
+            _note_best(lsq, theta, cost, outer, step)
         if step % 10 == 0:
             say(f"  outer {outer} adam {step:4d}  cost {cost:.8e}")
         if not math.isfinite(cost) or (
@@ -471,8 +532,6 @@ def run_adam(
                 f"(best {best_cost:.6e}); stopped and kept the best iterate"
             )
             return _Outcome(best_theta, "diverged", msg, step, step + 1, grad_cos)
-        if cost < best_cost:
-            best_theta, best_cost = theta, cost
         if step and abs(prev - cost) < tol.cost_rtol * abs(prev):
             msg = f"relative cost change below {tol.cost_rtol:g} after {step} steps"
             return _Outcome(best_theta, "converged", msg, step, step + 1, grad_cos)
