@@ -14,15 +14,24 @@ Conventions:
   `eps = alpha T`, `EA = 1 / alpha` (force units); Kelvin-Voigt damping adds
   `c_d eps'` (`c_d` in N s, per unit strain rate). With a changing `L(t)` the strain
   rate is the material one, `eps' = |d|' / l0 - |d| l0' / l0^2`.
-- **Tension only, smoothly.** The tension is
-  `T = s softplus((EA eps + c_d eps') / s)` with the stated width `s = tension_width`
-  (N, default 0.1 N, a static option of each tether): a softplus-smoothed
-  `max(0, EA eps + c_d eps')`, never negative, never pushing, and smooth for
-  gradients. At zero linear tension the smoothed one is `s ln 2`; where the linear
-  tension is below `-10 s` it is under `5e-5 s`, and above `+10 s` it differs from the
-  linear law by less than `5e-5 s`. Choose `s` well below the working tensions (the
-  default suits tensions of tens of newtons and more; the tests use 1e-4 N for a 6 N
-  chain).
+- **Tension only, and none while slack.** A rope's fibres are unloaded while it is
+  slack, so neither its stiffness nor its damping acts: the tension is
+  `T = G(EA eps / s) * s softplus((EA eps + c_d eps') / s)` ([`cable_tension`][])
+  with the stated width `s = tension_width` (N, default 0.1 N, a static option of
+  each tether). The *taut gate* `G` ([`taut_gate`][]) is a C^2 smooth step of the
+  strain: exactly 0 for `eps <= 0` (a slack segment, lengthening or not, transmits
+  nothing: its free end falls freely), exactly 1 once the elastic tension `EA eps`
+  reaches `s` (a strain of `s / EA`), the quintic `10 u^3 - 15 u^4 + 6 u^5`,
+  `u = EA eps / s`, between. The softplus is a smooth `max(0, EA eps + c_d eps')`:
+  a taut rope in fast contraction (`c_d eps' < -EA eps`) cannot push either, its
+  tension falls to (nearly) zero. Where `EA eps >= s` the gate is exactly 1 and the
+  tension is the softplus alone; where moreover `EA eps + c_d eps' > 10 s` it
+  differs from the linear Kelvin-Voigt law by less than `5e-5 s` (by nothing at all
+  in float64 once it exceeds about `37 s`). Choose `s` well below the working
+  tensions (the default suits tensions of tens of newtons and more; the tests use
+  1e-4 N for a 6 N chain); a larger `s` eases the step-size controller at the
+  instant a slack rope snaps taut (the damping force `c_d eps'` then rises over the
+  strain `s / EA` instead of jumping).
 - **Length change.** A winch changes the unstretched length `L(t)`; the thread keeps its
   node count and every segment shares the change: `l0 = L(t) / N` (uniform
   distribution over the segments, no node is added or removed). Node masses follow,
@@ -76,7 +85,9 @@ __all__ = [
     "TetherEnds",
     "TetherForces",
     "TetherLength",
+    "cable_tension",
     "smooth_tension",
+    "taut_gate",
 ]
 
 
@@ -118,6 +129,45 @@ def smooth_tension(raw: ArrayLike, scale: ArrayLike) -> Array:
     for `raw >> scale`.
     """
     return scale * jax.nn.softplus(raw / scale)
+
+
+def taut_gate(elastic: ArrayLike, scale: ArrayLike) -> Array:
+    """The taut gate of a cable: a C^2 smooth step of the elastic tension `EA eps`.
+
+    **Arguments:**
+
+    - `elastic`: the elastic tension `EA eps` (N); negative while slack.
+    - `scale`: the width in force units (`tension_width`, N): the gate opens over the
+      strains `0 <= eps <= scale / EA`.
+
+    **Returns:** `G = 10 u^3 - 15 u^4 + 6 u^5` with `u = clip(elastic / scale, 0, 1)`:
+    exactly 0 while slack (`eps <= 0`), exactly 1 once `elastic >= scale`, its first
+    and second derivatives continuous (zero at both ends of the opening).
+    """
+    u = jnp.clip(elastic / scale, 0.0, 1.0)
+    return u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+
+
+def cable_tension(
+    eps: ArrayLike, eps_dot: ArrayLike, EA: ArrayLike, c_d: ArrayLike, scale: ArrayLike
+) -> Array:
+    """Tension of a Kelvin-Voigt cable that carries no load while slack.
+
+    `T = taut_gate(EA eps, s) * smooth_tension(EA eps + c_d eps', s)`: no stiffness
+    and no damping while slack (`eps <= 0`), the softplus-smoothed
+    `max(0, EA eps + c_d eps')` once taut (`EA eps >= s`), a smooth blend over the
+    strains between; never negative (see the module docstring).
+
+    **Arguments:**
+
+    - `eps`, `eps_dot`: the strain and its material rate (1/s).
+    - `EA`: axial stiffness (N); `c_d`: damping (N s per unit strain rate).
+    - `scale`: the width `s = tension_width` (N) of the gate and of the softplus.
+
+    **Returns:** the tension (N), `>= 0`; exactly 0 where `eps <= 0`.
+    """
+    elastic = EA * eps
+    return taut_gate(elastic, scale) * smooth_tension(elastic + c_d * eps_dot, scale)
 
 
 def _dot3(a, b):
@@ -507,14 +557,16 @@ class RigidLink(AbstractTether):
 
 
 class ElasticLink(AbstractTether):
-    """Weightless elastic link: tension-only spring with Kelvin-Voigt damping,
-    `T = smooth_max(0, EA eps + c_d eps')`, `eps = |d| / L - 1`.
+    """Weightless elastic link: tension-only spring with Kelvin-Voigt damping that
+    carries no load while slack, `T = cable_tension(eps, eps', EA, c_d, s)`,
+    `eps = |d| / L - 1` (see the module docstring).
 
     **Arguments:**
 
     - `L0`: unstretched length (m); `EA`: axial stiffness (N); `c_d`: damping (N s per
       unit strain rate, >= 0).
-    - `tension_width`: softplus width in force units (N, static, default 0.1).
+    - `tension_width`: width `s` of the taut gate and of the softplus in force units
+      (N, static, default 0.1).
     """
 
     L0: Scalar
@@ -542,7 +594,7 @@ class ElasticLink(AbstractTether):
         L = length.L
         eps = dist / L - 1.0
         eps_dot = jnp.dot(e, dv) / L - dist * length.L_dot / L**2
-        T = smooth_tension(self.EA * eps + self.c_d * eps_dot, self.tension_width)
+        T = cable_tension(eps, eps_dot, self.EA, self.c_d, self.tension_width)
         zero = jnp.zeros((), d.dtype)
         return TetherForces(
             T * e, -T * e, zero, zero, jnp.zeros(0, d.dtype), T, T, e, zero,
@@ -570,7 +622,8 @@ class LumpedThread(AbstractTether):
     - `c_d`: Kelvin-Voigt damping (N s per unit strain rate).
     - `n_segments`: N (static, >= 1).
     - `free_a`, `free_b`: whether an end is free (its node in the state; static).
-    - `tension_width`: softplus width in force units (N, static, default 0.1).
+    - `tension_width`: width `s` of the taut gate and of the softplus in force units
+      (N, static, default 0.1; see the module docstring).
 
     State: the positions (NED, m) then the velocities (m/s) of the state nodes (the
     N - 1 interior nodes plus any free end), `6 n` entries.
@@ -634,6 +687,46 @@ class LumpedThread(AbstractTether):
         sl = self._state_slice()
         return jnp.concatenate([P[sl].reshape(-1), V[sl].reshape(-1)])
 
+    def stiffest_rate(self, L: float | None = None) -> float:
+        """Spectral radius (1/s) of the thread's taut axial dynamics at unstretched
+        length `L` (default `L0`): the largest `|lambda|` of
+        `m lambda^2 + (c_d / l0) kappa lambda + (EA / l0) kappa = 0` with
+        `m = m_T0 l0`, `l0 = L / N` and `kappa` the largest eigenvalue of the chain's
+        mass-weighted connectivity (the state nodes free, ends at bodies or the ground
+        held: a body is far heavier than a node). Undamped, it is the stiffest
+        segment's frequency `sqrt(kappa) sqrt(EA / (l0 m))`, up to
+        `2 sqrt(EA / m_T0) / l0` for a long chain. An explicit solver's step is held
+        to about its stability bound over this rate (see
+        `kitejax.systems.explicit_steps_needed`).
+
+        **Arguments:**
+
+        - `L`: the unstretched length (m; concrete).
+
+        **Returns:** the rate (1/s); 0 for a single segment between two held ends (no
+        node of its own).
+        """
+        L = float(self.L0 if L is None else L)
+        N = self.n_segments
+        l0 = L / N
+        m = float(self.m_T0) * l0
+        k, c = float(self.EA) / l0, float(self.c_d) / l0
+        K = np.zeros((N + 1, N + 1))
+        for j in range(N):  # segment j joins nodes j and j + 1
+            K[j : j + 2, j : j + 2] += np.array([[1.0, -1.0], [-1.0, 1.0]])
+        w = np.ones(N + 1)
+        w[0] = w[N] = 0.5
+        sl = self._state_slice()
+        idx = np.arange(N + 1)[sl]
+        if idx.size == 0:
+            return 0.0
+        Ks = K[np.ix_(idx, idx)] / np.sqrt(np.outer(w[idx], w[idx]))
+        kappa = float(np.max(np.linalg.eigvalsh(Ks)))
+        omega2, b = kappa * k / m, kappa * c / m
+        if b * b <= 4.0 * omega2:
+            return float(np.sqrt(omega2))
+        return float(0.5 * (b + np.sqrt(b * b - 4.0 * omega2)))
+
     def _state_slice(self) -> slice:
         return slice(0 if self.free_a else 1, self.n_segments + (1 if self.free_b else 0))
 
@@ -670,7 +763,7 @@ class LumpedThread(AbstractTether):
         dist_dot = _dot3(e, V[:, 1:] - V[:, :-1])
         eps = dist / l0 - 1.0
         eps_dot = dist_dot / l0 - dist * l0_dot / l0**2
-        T = smooth_tension(self.EA * eps + self.c_d * eps_dot, self.tension_width)
+        T = cable_tension(eps, eps_dot, self.EA, self.c_d, self.tension_width)
         return l0, D, dist, e, eps, eps_dot, T
 
     def _drag(self, X, V, dist, e, wind, atmosphere):

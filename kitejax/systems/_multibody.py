@@ -34,10 +34,13 @@ braking parachute); a link's are its tether's with the link's prefix (`"tether.E
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ..physics._aero import AbstractCanopyAero, seed_angles, smooth_sideslip
@@ -70,7 +73,9 @@ __all__ = [
     "GroundPoint",
     "Link",
     "TetheredBodies",
+    "StepEstimate",
     "euler321_along",
+    "explicit_steps_needed",
 ]
 
 BODY_STATE = 13
@@ -678,3 +683,85 @@ class TetheredBodies(AbstractSystem):
         refs.update(self.wind.parameter_refs(lambda s: s.wind, prefix="wind."))
         refs["g"] = ParamRef(lambda s: s.g)
         return refs
+
+
+# ------------------------------------------------------------- step budget
+# The stability bound of Tsit5 / Dopri5 along the imaginary and the negative real
+# axis is about 3.3-3.5 step-rate units; 3 leaves room for the rejected steps.
+_EXPLICIT_STABILITY = 3.0
+
+
+class StepEstimate(NamedTuple):
+    """How many steps an explicit solver needs for the threads of a system.
+
+    - `steps`: the estimated number of steps over the span (stability-bound).
+    - `rate`: the stiffest thread's spectral radius (1/s).
+    - `link`: the prefix of that thread's link (`"tether."`).
+    - `message`: one sentence saying so, with the `max_steps` to set and the
+      alternative (an implicit-explicit solver).
+    """
+
+    steps: int
+    rate: float
+    link: str
+    message: str
+
+
+def _min_length(link: Link, t0: float, t1: float) -> float:
+    """The shortest unstretched length of a link over `[t0, t1]` (33 samples: a
+    winch reeling in shortens the segments and stiffens them)."""
+    ts = np.linspace(t0, t1, 33)
+    return float(min(float(link.length(float(t)).L) for t in ts))
+
+
+def _round_up_125(x: float) -> int:
+    """The smallest of 1, 2, 5 times a power of ten that is >= `x` (>= 1)."""
+    e = 10 ** math.floor(math.log10(max(x, 1.0)))
+    return int(next(m * e for m in (1, 2, 5, 10) if m * e >= x))
+
+
+def explicit_steps_needed(system, t0, t1) -> StepEstimate | None:
+    """Estimate the steps an explicit solver (the default Tsit5) needs to integrate
+    the lumped-mass threads of a system from `t0` to `t1`.
+
+    A taut thread's axial modes bound an explicit step to about `3 / rate`, where
+    `rate` is the stiffest thread's spectral radius
+    ([`LumpedThread.stiffest_rate`][]: `2 sqrt(EA / m_T0) / l0` for a long undamped
+    chain of segments `l0`, more with strong Kelvin-Voigt damping), at the shortest
+    length a winch gives it over the span. The steps are then about
+    `(t1 - t0) rate / 3`; accuracy may ask for more, never fewer.
+
+    **Arguments:**
+
+    - `system`: any system; only a [`TetheredBodies`][] with a `LumpedThread` gives
+      an estimate.
+    - `t0`, `t1`: the span (s; concrete).
+
+    **Returns:** a [`StepEstimate`][] (`steps`, `rate`, `link`, `message`), or `None`
+    when the system has no thread or its parameters are traced.
+    """
+    from ..physics._tether import LumpedThread
+
+    links = getattr(system, "links", ())
+    best = None
+    try:
+        span = abs(float(t1) - float(t0))
+        for lk in links:
+            if isinstance(lk.tether, LumpedThread):
+                rate = lk.tether.stiffest_rate(_min_length(lk, float(t0), float(t1)))
+                if best is None or rate > best[0]:
+                    best = (rate, lk.prefix)
+    except Exception:  # traced parameters or times: no estimate
+        return None
+    if best is None or best[0] <= 0.0:
+        return None
+    rate, prefix = best
+    steps = max(1, math.ceil(span * rate / _EXPLICIT_STABILITY))
+    suggest = _round_up_125(1.5 * steps)
+    message = (
+        f"the thread '{prefix.rstrip('.')}' (stiffest axial rate {rate:.3g} 1/s) "
+        f"holds an explicit solver to about {steps:,} steps over {span:g} s: set "
+        f"max_steps to {suggest:,} or more, or use an implicit-explicit solver "
+        f"(solver=kj.imex_solver(), the thread's tensions implicit)"
+    )
+    return StepEstimate(steps, rate, prefix, message)
