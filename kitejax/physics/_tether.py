@@ -145,7 +145,10 @@ def taut_gate(elastic: ArrayLike, scale: ArrayLike) -> Array:
     and second derivatives continuous (zero at both ends of the opening).
     """
     u = jnp.clip(elastic / scale, 0.0, 1.0)
-    return u**3 * (10.0 + u * (-15.0 + 6.0 * u))
+    # G(u) = 1 - G(1 - u): each half from its own end, so that G never exceeds 1
+    v = jnp.minimum(u, 1.0 - u)
+    half = v**3 * (10.0 + v * (-15.0 + 6.0 * v))
+    return jnp.where(u <= 0.5, half, 1.0 - half)
 
 
 def cable_tension(

@@ -686,9 +686,11 @@ class TetheredBodies(AbstractSystem):
 
 
 # ------------------------------------------------------------- step budget
-# The stability bound of Tsit5 / Dopri5 along the imaginary and the negative real
-# axis is about 3.3-3.5 step-rate units; 3 leaves room for the rejected steps.
-_EXPLICIT_STABILITY = 3.0
+# Steps per unit of `span * rate` an explicit solver takes on a stiff thread, accepted
+# and rejected together: Tsit5 on an undamped hanging chain (10 segments, EA = 2e5 N,
+# 1 s) took 1788, 1712 and 2434 steps at rtol 1e-4, 1e-6, 1e-8 for span * rate = 1994,
+# whatever the tolerance (the stability bound, not accuracy, sets the step).
+_EXPLICIT_STABILITY = 1.15
 
 
 class StepEstimate(NamedTuple):
@@ -724,12 +726,14 @@ def explicit_steps_needed(system, t0, t1) -> StepEstimate | None:
     """Estimate the steps an explicit solver (the default Tsit5) needs to integrate
     the lumped-mass threads of a system from `t0` to `t1`.
 
-    A taut thread's axial modes bound an explicit step to about `3 / rate`, where
+    A taut thread's axial modes bound an explicit step to about `1.15 / rate`
+    (measured with Tsit5, its rejected steps included), where
     `rate` is the stiffest thread's spectral radius
     ([`LumpedThread.stiffest_rate`][]: `2 sqrt(EA / m_T0) / l0` for a long undamped
     chain of segments `l0`, more with strong Kelvin-Voigt damping), at the shortest
     length a winch gives it over the span. The steps are then about
-    `(t1 - t0) rate / 3`; accuracy may ask for more, never fewer.
+    `(t1 - t0) rate / 1.15`; a sharp wave (a release, a snap) may ask more for
+    accuracy at tight tolerances, never much fewer.
 
     **Arguments:**
 
