@@ -1,8 +1,24 @@
 """System files of the tethered kinds: `wind-kite`, `canopy-riser-payload`.
 
-Both are configurations of [`TetheredBodies`][]. The main canopy's tables are those of
-the `canopy-payload` kind under `main.` (`[main.canopy]`, `[main.payload]`,
-`[main.apparent_mass]`, `[main.aero]`, validated by the same code), its parameter
+Both are configurations of [`TetheredBodies`][].
+
+**Inertia: which point each table is about** (`docs/model/inertia-convention.md`).
+Every body's dynamics are written about its koush O (the reference point of its
+state), so each body's inertia ends up about O; the tables give it as follows:
+
+- `[main.canopy] inertia = [J_xx, J_yy, J_zz, J_xy, J_xz, J_yz]`: about the **koush**
+  O of the main canopy (body axes), with the centre of mass at `r_c`; used as given.
+- `[main.payload] inertia_cm` and `[payload] inertia_cm`: about the payload's own
+  **centre of mass**, moved to O by the parallel-axis theorem
+  `J_O = J_cm + m [y^2 + z^2, x^2 + z^2, x^2 + y^2, x y, x z, y z]` (the last three
+  are products of inertia `integral x y dm`, so they shift by `+ m x y`).
+- `[brake] J_x_cm`, `J_3_cm` (or `J_x`, `J_3`): the braking parachute's axial and
+  transverse moments about its **centre of mass** on its axis at `(-l_3, 0, 0)`,
+  moved to its koush the same way (`J_xx = J_x`, `J_yy = J_zz = J_3 + m l_3^2`).
+
+The main canopy's tables are those of the `canopy-payload` kind under `main.`
+(`[main.canopy]`, `[main.payload]`, `[main.apparent_mass]`, `[main.aero]`, validated
+by the same code), its parameter
 names have no prefix; `[atmosphere]`, `[wind]`, `[controls]`, `[simulate]` are as for
 `canopy-payload`. Every key is checked; errors name file:line, key and value.
 
@@ -12,11 +28,14 @@ kind = "wind-kite"              # or "canopy-riser-payload"
 name = "..."; g = 9.80665
 
 [main.canopy] / [main.payload] / [main.apparent_mass] / [main.aero]   # as canopy-payload
+                                # [main.canopy] inertia: about the KOUSH O
+                                # [main.payload] inertia_cm: about the payload's cm
 
 [brake]                         # wind-kite: the braking parachute (axisymmetric)
 mass = 2.0                      # kg
 l_3 = 1.5                       # koush -> centre of mass = centre of pressure (m)
-J_x = 0.2; J_3 = 1.0            # axial and transverse inertia about its cm (kg m^2)
+J_x_cm = 0.2; J_3_cm = 1.0      # axial and transverse inertia about its CENTRE OF
+                                # MASS (kg m^2); `J_x`, `J_3` are the same keys
 [brake.apparent_mass]           # about its koush: preset "axisymmetric" | "none" | ...
 [brake.aero]                    # model "axisymmetric": S, C_T = [...], C_N, C_m
                                 # (centre of pressure forced to (-l_3, 0, 0))
@@ -102,14 +121,25 @@ def _main_body(doc: TomlDoc) -> Body:
     return Body(body, lam, aero, prefix="", controlled=True)
 
 
+def _about_cm(sec, name: str) -> float:
+    """A brake moment of inertia about its centre of mass: key `<name>_cm`, or its
+    shorter spelling `<name>` (the same quantity; one of the two, not both)."""
+    if name in sec and name + "_cm" in sec:
+        raise sec.error(f"give '{name}_cm' or '{name}' (the same moment about the "
+                        f"centre of mass), not both", name + "_cm")  # fmt: skip
+    key = name + "_cm" if name + "_cm" in sec else name
+    return sec.get_float(key, positive=True)
+
+
 def _brake_body(doc: TomlDoc) -> Body:
     sec = doc.section("brake")
     m = sec.get_float("mass", positive=True)
     l3 = sec.get_float("l_3", nonnegative=True)
-    jx = sec.get_float("J_x", positive=True)
-    j3 = sec.get_float("J_3", positive=True)
+    jx = _about_cm(sec, "J_x")
+    j3 = _about_cm(sec, "J_3")
     for k in list(sec.keys()):
-        if k not in {"mass", "l_3", "J_x", "J_3", "apparent_mass", "aero"}:
+        if k not in {"mass", "l_3", "J_x", "J_3", "J_x_cm", "J_3_cm", "apparent_mass",
+                     "aero"}:  # fmt: skip
             raise sec.error(f"unknown key '{k}' in [brake]", k)
     r_c = jnp.array([-l3, 0.0, 0.0])
     inertia = shift_inertia_to_point(m, jnp.array([jx, j3, j3, 0.0, 0.0, 0.0]), r_c)
