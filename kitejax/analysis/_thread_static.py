@@ -303,10 +303,10 @@ def thread_equilibrium(
     `converged=False`, never raised.
     """
     _check(system)
-    y0 = _start(system, t, guess)
     for name, v in (("atol", atol), ("xtol", xtol)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+    y0 = _start(system, t, guess)
     y, res, it, ok = _solve(system, y0, jnp.asarray(t, dtype=float), atol, xtol,
                             int(max_iter))  # fmt: skip
     tensions, nodes = _report(system, y, t)
