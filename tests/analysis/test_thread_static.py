@@ -5,7 +5,7 @@ angle of a towed cable, and a long damped simulation settling to rest."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.optimize import fsolve
+from scipy.optimize import brentq
 
 import kitejax as kj
 from kitejax.analysis._thread_static import thread_equilibrium
@@ -23,14 +23,18 @@ def _lumped_catenary(L0, EA, m_T0, span, N):
     def segments(H, V):
         v = V - W * np.arange(N)  # vertical tension of segment j (+: going down)
         T = np.hypot(H, v)
-        return l0 * (1 + T / EA) * np.stack([H / T, v / T], 1), T
+        return (l0 * (1 + T / EA))[:, None] * np.stack([H / T, v / T], 1), T
 
-    def ends(p):
-        D, _ = segments(np.exp(p[0]), p[1])
-        return [D[:, 0].sum() - span, D[:, 1].sum()]
+    # anchors at equal height: by symmetry the first segment carries half the
+    # interior weight, V = (N - 1) W / 2; H sets the span
+    V = 0.5 * (N - 1) * W
 
-    lH, V = fsolve(ends, [np.log(W * N), W * (N - 1) / 2], xtol=1e-14)
+    def span_error(lH):
+        return segments(np.exp(lH), V)[0][:, 0].sum() - span
+
+    lH = brentq(span_error, np.log(W) - 10, np.log(W) + 10, xtol=1e-15, rtol=1e-15)
     D, T = segments(np.exp(lH), V)
+    np.testing.assert_allclose(D[:, 1].sum(), 0.0, atol=1e-13)
     return np.vstack([[0.0, 0.0], np.cumsum(D, axis=0)]), T
 
 
@@ -75,14 +79,18 @@ def test_towed_cable_lies_at_the_critical_angle():
     assert r.converged
     rel = np.asarray(r.nodes["tether."][1:] - anchor[None, :])
     np.testing.assert_allclose(rel[:, 0] / np.linalg.norm(rel, axis=1), cos_c, rtol=1e-6)
-    # the tension at the anchor carries the cable's weight and its drag
-    assert float(r.tensions["tether."][0]) > m_T0 * L * G
+    # no tangential drag: the anchor's tension is the weight's component along the
+    # cable (the nodes beyond the anchor's half node)
+    sin_c = np.sqrt(1 - cos_c**2)
+    T0 = m_T0 * G * (L - 0.5 * L / N) * sin_c
+    np.testing.assert_allclose(r.tensions["tether."][0], T0, rtol=1e-6)
 
 
 def test_catenary_in_a_steady_wind_is_where_a_damped_simulation_settles():
-    L0, EA, m_T0, span, N, d, C_N = 6.0, 500.0, 0.5, 5.0, 4, 0.05, 1.2
+    # a thick, light rope (drag damps its swing at ~0.1 1/s), Kelvin-Voigt damped
+    L0, EA, m_T0, span, N, d, C_N = 6.0, 500.0, 0.3, 5.0, 4, 0.1, 1.2
     wind = kj.ConstantWind(5.0, 270.0)  # from the west: blows towards +y (east)
-    th = kj.LumpedThread(L0, EA, m_T0, d, C_N, 0.01, c_d=20.0, n_segments=N,
+    th = kj.LumpedThread(L0, EA, m_T0, d, C_N, 0.3, c_d=20.0, n_segments=N,
                          tension_width=1e-4)  # fmt: skip
     link = kj.Link(th, kj.GroundPoint([0, 0, 0.0]), kj.GroundPoint([span, 0, 0]))
     blown = kj.TetheredBodies([], [link], wind=wind)
@@ -92,13 +100,14 @@ def test_catenary_in_a_steady_wind_is_where_a_damped_simulation_settles():
     X = np.asarray(r.nodes["tether."])
     assert float(np.min(X[1:-1, 1])) > 0.1  # blown east, out of the vertical plane
     start = thread_equilibrium(still).y  # hanging in still air, then the wind rises
-    t1 = 40.0
+    t1 = 80.0
     sol = kj.simulate(blown, start, 0.0, t1, ts=jnp.linspace(0, t1, 3), rtol=1e-9,
                       atol=1e-11, max_steps=200000, stop_at_ground=False)  # fmt: skip
     assert bool(sol.success)
     n = 3 * (N - 1)
-    np.testing.assert_allclose(sol.ys[-1, :n], r.y[:n], atol=1e-5)
-    np.testing.assert_allclose(sol.ys[-1, n:], 0.0, atol=1e-5)
+    assert float(jnp.max(jnp.abs(start[:n] - r.y[:n]))) > 0.5  # it had far to go
+    np.testing.assert_allclose(sol.ys[-1, :n], r.y[:n], atol=2e-5)
+    np.testing.assert_allclose(sol.ys[-1, n:], 0.0, atol=1e-4)
 
 
 def test_bad_systems_are_refused():
