@@ -50,7 +50,7 @@ model = "rigid" | "elastic" | "thread"
 length = 30.0                   # unstretched (m)
 EA = 2e5; c_d = 200.0           # elastic, thread (N; N s)
 m_T0 = 0.05; d = 0.006; C_N = 1.1; C_f = 0.01; n_segments = 10   # thread
-tension_width = 0.1             # softplus width (N), elastic and thread
+tension_width = 0.1             # width of the taut gate and softplus (N), elastic, thread
 baumgarte_omega = 20.0          # rigid
 
 [initial]                       # the main canopy as in canopy-payload, plus
