@@ -298,9 +298,10 @@ def thread_equilibrium(
     - `max_iter`: Levenberg-Marquardt iterations at most.
 
     **Returns:** a [`ThreadEquilibrium`][] (`y`, `converged`, `residual`,
-    `iterations`, `tensions`, `nodes`). A thread that has no rest state (a free end
-    in a wind that reverses with height, a winch still moving) is reported with
-    `converged=False`, never raised.
+    `iterations`, `tensions`, `nodes`). Where the iteration stalls short of rest
+    the result says so (`converged=False`, the `residual`); it is never raised. A
+    winch moving at `t` enters through its strain rate (the Kelvin-Voigt term of
+    the paid-out length): the state is then the quasi-static one of that instant.
     """
     _check(system)
     for name, v in (("atol", atol), ("xtol", xtol)):
