@@ -86,11 +86,17 @@ nav:
       - Tethered bodies and the wind kite: guides/tethered.md
       - Ground-tethered kite: guides/ground-kite.md
       - Point-mass descent: guides/descent.md
+      - Descent checks and honest spreads: guides/descent-checks.md
       - Fast ensembles and gradients: guides/ensembles.md
-  - Flight logs and channel maps: logs/index.md
+  - Flight logs:
+      - Logs and channel maps: logs/index.md
+      - Load-time checks: logs/checks.md
   - Fitting: fitting/index.md
   - Monte Carlo and sensitivity: studies.md
-  - Command line: cli/index.md
+  - Command line:
+      - Commands: cli/index.md
+      - Exit codes: cli/exit-codes.md
+      - Output folders and Ctrl-C: cli/outputs.md
   - File formats:
       - System files: reference/system-files.md
       - Channel maps: reference/channel-map.md
@@ -104,6 +110,7 @@ nav:
       - Atmosphere and wind: model/atmosphere.md
       - Tethers: model/tethers.md
       - Multi-body assembly: model/multibody.md
+      - Inertia conventions: model/inertia-convention.md
       - Point-mass descent: model/descent.md
       - Planar system (1964): model/planar.md
       - Measurements: model/measurements.md

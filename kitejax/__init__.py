@@ -287,7 +287,9 @@ from .physics._tether import (
     TetherEnds,
     TetherForces,
     TetherLength,
+    cable_tension,
     smooth_tension,
+    taut_gate,
 )
 from .systems._multibody import (
     Body,
@@ -295,8 +297,10 @@ from .systems._multibody import (
     FreeEnd,
     GroundPoint,
     Link,
+    StepEstimate,
     TetheredBodies,
     euler321_along,
+    explicit_steps_needed,
 )
 
 # --- point-mass descent under recovery phases (issue 13) ---
@@ -337,6 +341,7 @@ from .physics._tether import LoggedReel
 # --- wind-kite identification and ensembles (issue 9, kitefit) ---
 # isort: split
 from .analysis._tethered_trim import tethered_initial_table, trim_tethered
+from .analysis._thread_static import ThreadEquilibrium, thread_equilibrium
 
 # --- IMEX integration of stiff tethers (imex helper) ---
 # isort: split

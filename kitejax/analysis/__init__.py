@@ -52,6 +52,8 @@ from ._sobol import sobol_montecarlo as sobol_montecarlo
 # --- wind-kite identification and ensembles (issue 9, kitefit) ---
 from ._tethered_trim import tethered_initial_table as tethered_initial_table
 from ._tethered_trim import trim_tethered as trim_tethered
+from ._thread_static import ThreadEquilibrium as ThreadEquilibrium
+from ._thread_static import thread_equilibrium as thread_equilibrium
 
 # --- IMEX integration of stiff tethers (imex helper) ---
 # isort: split

@@ -83,7 +83,9 @@ from ._tether import RigidLink as RigidLink
 from ._tether import TetherEnds as TetherEnds
 from ._tether import TetherForces as TetherForces
 from ._tether import TetherLength as TetherLength
+from ._tether import cable_tension as cable_tension
 from ._tether import smooth_tension as smooth_tension
+from ._tether import taut_gate as taut_gate
 from ._wind import AbstractWind as AbstractWind
 from ._wind import ConstantWind as ConstantWind
 from ._wind import LogWind as LogWind

@@ -20,8 +20,10 @@ from ._multibody import BodyPoint as BodyPoint
 from ._multibody import FreeEnd as FreeEnd
 from ._multibody import GroundPoint as GroundPoint
 from ._multibody import Link as Link
+from ._multibody import StepEstimate as StepEstimate
 from ._multibody import TetheredBodies as TetheredBodies
 from ._multibody import euler321_along as euler321_along
+from ._multibody import explicit_steps_needed as explicit_steps_needed
 from ._planar import PLANAR_PARAMETER_NAMES as PLANAR_PARAMETER_NAMES
 from ._planar import PlanarParachuteLoad as PlanarParachuteLoad
 from ._planar_stability import Equilibrium as Equilibrium
