@@ -810,8 +810,8 @@ def descent_summary(result, record: FitRecord, info: dict, *, samples: int = 200
     from, its uncertainty, the span left out) and drag area with plain and coloured
     standard errors; the identifiability notes; the landing prediction with the
     parameters its spread leaves out; the plausibility `warnings` and `misfit`
-    findings (`kitejax.identify._descent_checks.descent_checks`) and `status` (`"misfit"` when there is one,
-    else `"ok"`).
+    findings (`kitejax.identify._descent_checks.descent_checks`) and `status`
+    (`"misfit"` when there is one, else `"ok"`).
 
     Without [`follow_fitted_changes`][] first, the fitted model's event change
     times are still read and reported, and a warning says when the samples left out
