@@ -35,6 +35,7 @@ import argparse
 import ast
 import copy
 import dataclasses
+import fnmatch
 import json
 import os
 import pathlib
@@ -97,6 +98,40 @@ TESTS: dict[str, list[str]] = {
     "logs/_log_presets.py": ["tests/logs/test_log_presets.py"],
     "identify/_equation_error.py": ["tests/identify/test_equation_error.py"],
     "identify/_descent.py": ["tests/identify/test_descent_fit.py"],
+    "identify/_fit.py": [
+        "tests/identify/test_identify.py",
+        "tests/identify/test_ties.py",
+    ],
+    "identify/_parameters.py": [
+        "tests/identify/test_ties.py",
+        "tests/identify/test_measurement.py",
+        "tests/identify/test_identify.py",
+    ],
+    "identify/_records.py": [
+        "tests/identify/test_coloured_noise.py",
+        "tests/identify/test_identify.py",
+    ],
+    "identify/_report.py": ["tests/identify/test_report_cli.py"],
+    "identify/_problem.py": [
+        "tests/identify/test_problem_start_state.py",
+        "tests/identify/test_identify.py",
+    ],
+    "identify/_virtual.py": ["tests/identify/test_virtual.py"],
+    "identify/_measurement.py": ["tests/identify/test_measurement.py"],
+    "systems/_base.py": ["tests/systems/test_canopy.py"],
+    "systems/_canopy.py": ["tests/systems/test_canopy.py"],
+    "systems/_planar.py": [
+        "tests/systems/test_planar_model.py",
+        "tests/systems/test_canopy.py",
+    ],
+    "systems/_planar_stability.py": ["tests/systems/test_planar_stability.py"],
+    "physics/_aero.py": ["tests/physics/test_aero.py"],
+    "physics/_vec.py": ["tests/physics/test_vec.py", "tests/physics/test_aero.py"],
+    "physics/_bodies.py": ["tests/physics/test_bodies.py"],
+    "physics/_geometry.py": [
+        "tests/physics/test_geometry.py",
+        "tests/physics/test_bodies.py",
+    ],
 }
 
 BINOP_SWAP = {ast.Add: ast.Sub, ast.Sub: ast.Add, ast.Mult: ast.Div, ast.Div: ast.Mult}
@@ -422,7 +457,7 @@ def _top_level_names(source: str) -> set[str]:
     return names
 
 
-def tests_for(module: str, source: str) -> list[str]:
+def tests_for(module: str, source: str, exclude: list[str] = ()) -> list[str]:
     pkg = module.split("/")[0]
     names = _top_level_names(source)
     folder = ROOT / "tests" / pkg
@@ -438,7 +473,8 @@ def tests_for(module: str, source: str) -> list[str]:
             auto.append(rel)
     chosen = TESTS.get(module, auto)
     # the focused mutation tests first: with -x they kill fastest
-    return mutants_tests + [t for t in chosen if t not in mutants_tests]
+    tests = mutants_tests + [t for t in chosen if t not in mutants_tests]
+    return [t for t in tests if not any(fnmatch.fnmatch(t, g) for g in exclude)]
 
 
 # --------------------------------------------------------------------- running
@@ -620,6 +656,13 @@ def _parse(argv):
     )
     p.add_argument("--out", type=pathlib.Path, help="output folder")
     p.add_argument("--rerun", type=pathlib.Path, help="results.json: rerun its survivors")
+    p.add_argument(
+        "--exclude-tests",
+        action="append",
+        metavar="GLOB",
+        help="leave out test files matching GLOB (e.g. 'tests/*/test_mutants_*': "
+        "what the other tests alone catch)",
+    )
     p.add_argument("--list", action="store_true", help="list the sample, run nothing")
     p.add_argument(
         "--no-baseline",
@@ -640,6 +683,7 @@ def main(argv=None) -> int:
         candidates = [m for m in candidates if m.line in args.line]
     chosen = sample(candidates, args.n, args.seed)
     equivalent = load_equivalent()
+    exclude = args.exclude_tests or []
     previous = {}
     if args.rerun:
         previous = {r["key"]: r for r in json.loads(args.rerun.read_text())}
@@ -654,6 +698,8 @@ def main(argv=None) -> int:
         flush=True,
     )
     if args.list:
+        for module, (source, _) in modules.items():
+            print(f"  tests of {module}: {' '.join(tests_for(module, source, exclude))}")
         for m in chosen:
             print(f"  {m.module}:{m.line} [{m.kind}] {m.describe()}")
         return 0
@@ -666,7 +712,7 @@ def main(argv=None) -> int:
         baseline_done: set[str] = set()
         for i, m in enumerate(chosen):
             source = modules[m.module][0]
-            tests = tests_for(m.module, source)
+            tests = tests_for(m.module, source, exclude)
             eq = equivalent.get((m.module, m.original, m.mutated))
             prev = previous.get(m.key)
             if eq is not None:
