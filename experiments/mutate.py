@@ -79,7 +79,7 @@ TESTS: dict[str, list[str]] = {
         "tests/physics/test_logged_reel.py",
     ],
     "physics/_descent.py": ["tests/physics/test_descent_physics.py"],
-    "physics/_payload.py": ["tests/physics/test_descent_physics.py"],
+    "physics/_payload.py": ["tests/physics/test_bodies.py"],
     "systems/_multibody.py": [
         "tests/systems/test_multibody.py",
         "tests/systems/test_groundkite.py",
@@ -488,6 +488,8 @@ class Result:
     status: str  # killed | survived | timeout | equivalent | error
     seconds: float
     detail: str = ""
+    original: str = ""  # the full code, as `mutation_equivalent.toml` wants it
+    mutated: str = ""
 
 
 def load_equivalent(path: pathlib.Path = EQUIVALENT) -> dict[tuple[str, str, str], str]:

@@ -128,3 +128,66 @@ def test_feet_log_acceleration_is_the_rate_of_its_speed_in_si():
     vd = log["vel"].values[:, 2]
     ad = log["acc"].values[:, 2]
     np.testing.assert_allclose(np.gradient(vd, t), ad, rtol=1e-9)
+
+
+FILTER_CSV = """\
+t,state,alt
+0.0,idle,100
+0.5,2.0,110
+1.0,3,120
+1.5,idle,130
+2.0,2,140
+2.5,main,150
+"""
+
+FILTER_MAP = """\
+[time]
+column = "t"
+
+[[filter]]
+column = "state"
+equals = {equals}
+
+[channels.baro]
+kind = "altitude"
+columns = ["alt"]
+units = ["m"]
+"""
+
+
+def _filtered_times(equals=None, minimum=None, maximum=None):
+    if equals is not None:
+        text = FILTER_MAP.format(equals=equals)
+    else:
+        bounds = "".join(
+            f"{k} = {v}\n"
+            for k, v in (("min", minimum), ("max", maximum))
+            if v is not None
+        )
+        text = FILTER_MAP.replace('column = "state"\nequals = {equals}\n', "")
+        text = text.replace("[[filter]]\n", '[[filter]]\ncolumn = "alt"\n' + bounds)
+    log = read_csv_text(FILTER_CSV, "filter.csv", loads_toml(text, "filter.map.toml"))
+    return log["baro"].t.tolist()
+
+
+def test_numeric_filter_value_matches_the_cell_written_either_way():
+    """`equals = ["idle", 2]`: the number 2 matches the cells "2" and "2.0"."""
+    assert _filtered_times('["idle", 2]') == [0.0, 0.5, 1.5, 2.0]
+    assert _filtered_times('["main"]') == [2.5]
+
+
+def test_min_max_filters_keep_the_closed_interval():
+    assert _filtered_times(minimum=120.0) == [1.0, 1.5, 2.0, 2.5]
+    assert _filtered_times(maximum=120.0) == [0.0, 0.5, 1.0]
+    assert _filtered_times(minimum=110.0, maximum=140.0) == [0.5, 1.0, 1.5, 2.0]
+
+
+def test_header_without_data_rows_is_an_error_naming_the_file():
+    from kitejax._toml import ConfigError
+
+    with pytest.raises(ConfigError, match=r"empty\.csv: no header or no data rows"):
+        read_csv_text(
+            "t,state,alt\n", "empty.csv", loads_toml(FILTER_MAP.format(equals="[1]"))
+        )
+    with pytest.raises(ConfigError, match=r"empty\.csv: no header or no data rows"):
+        read_csv_text("\n\n", "empty.csv", loads_toml(FILTER_MAP.format(equals="[1]")))
