@@ -227,7 +227,7 @@ class Mutant:
 
     @property
     def key(self) -> str:
-        return f"{self.module}|{self.kind}|{self.original}|{self.mutated}"
+        return f"{self.module}:{self.start[0]}:{self.start[1]}|{self.kind}|{self.mutated}"
 
     def describe(self, width: int = 70) -> str:
         def short(s):
@@ -617,19 +617,21 @@ def all_mutants(package: str) -> dict[str, tuple[str, list[Mutant]]]:
 def table(results: list[Result], package: str) -> str:
     count = {
         s: sum(r.status == s for r in results)
-        for s in ("killed", "survived", "timeout", "equivalent", "error")
+        for s in ("killed", "survived", "timeout", "equivalent", "error", "skipped")
     }
     counted = count["killed"] + count["survived"] + count["timeout"]
     rate = 100.0 * count["survived"] / counted if counted else 0.0
     lines = [
         "| package | mutants | killed | survived | timeouts | equivalent | errors "
-        "| survival |",
-        "|---|---|---|---|---|---|---|---|",
+        "| skipped | survival |",
+        "|---|---|---|---|---|---|---|---|---|",
         f"| {package} | {len(results)} | {count['killed']} | {count['survived']} | "
-        f"{count['timeout']} | {count['equivalent']} | {count['error']} | {rate:.0f} % |",
+        f"{count['timeout']} | {count['equivalent']} | {count['error']} | "
+        f"{count['skipped']} | {rate:.0f} % |",
         "",
-        "Survival: survived / (killed + survived + timeouts); equivalent mutants and "
-        "errors (no test ran) are not counted.",
+        "Survival: survived / (killed + survived + timeouts); equivalent mutants, "
+        "errors (no test ran) and skipped mutants (their module's tests alone take "
+        "longer than --timeout) are not counted.",
         "",
         "| module | line | kind | mutation | status | s |",
         "|---|---|---|---|---|---|",
@@ -674,6 +676,14 @@ def _parse(argv):
     return p.parse_args(argv)
 
 
+def _rerun_key(x) -> tuple:
+    """What identifies a mutant across runs on the same source: module, line, kind
+    and the printed mutation."""
+    if isinstance(x, dict):
+        return (x["module"], x["line"], x["kind"], x["mutation"])
+    return (x.module, x.line, x.kind, x.describe())
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     modules = all_mutants(args.package)
@@ -688,8 +698,14 @@ def main(argv=None) -> int:
     exclude = args.exclude_tests or []
     previous = {}
     if args.rerun:
-        previous = {r["key"]: r for r in json.loads(args.rerun.read_text())}
-        chosen = [m for m in candidates if m.key in previous]
+        previous = {_rerun_key(r): r for r in json.loads(args.rerun.read_text())}
+        chosen = list(
+            {
+                _rerun_key(m): m
+                for m in reversed(candidates)
+                if _rerun_key(m) in previous
+            }.values()
+        )
         chosen.sort(key=lambda m: (m.module, m.line))
     out = args.out or ROOT / "experiments" / "out" / "mutation" / (
         f"{args.package}-n{args.n}-seed{args.seed}" + ("-rerun" if args.rerun else "")
@@ -712,27 +728,58 @@ def main(argv=None) -> int:
     try:
         check_import(tree)
         baseline_done: set[str] = set()
+        too_slow: set[str] = set()
         for i, m in enumerate(chosen):
             source = modules[m.module][0]
             tests = tests_for(m.module, source, exclude)
             eq = equivalent.get((m.module, m.original, m.mutated))
-            prev = previous.get(m.key)
+            prev = previous.get(_rerun_key(m))
             if eq is not None:
                 res = Result(
-                    m.key, m.module, m.line, m.kind, m.describe(), "equivalent", 0.0, eq
+                    m.key,
+                    m.module,
+                    m.line,
+                    m.kind,
+                    m.describe(),
+                    "equivalent",
+                    0.0,
+                    eq,
+                    m.original,
+                    m.mutated,
                 )
             elif prev is not None and prev["status"] != "survived":
-                res = Result(**prev)
+                res = Result(
+                    **{**prev, "key": m.key, "original": m.original, "mutated": m.mutated}
+                )
             else:
                 if not args.no_baseline and m.module not in baseline_done:
-                    status, dt, detail = run_tests(tree, tests, 4 * args.timeout, cache)
+                    status, dt, detail = run_tests(tree, tests, args.timeout, cache)
                     baseline_done.add(m.module)
                     print(
                         f"baseline {m.module}: {status} in {dt:.0f} s {detail}",
                         flush=True,
                     )
-                    if status != "survived":
+                    if status == "timeout":
+                        too_slow.add(m.module)
+                    elif status != "survived":
                         raise SystemExit(f"the unmutated tests of {m.module} do not pass")
+                if m.module in too_slow:
+                    res = Result(
+                        m.key,
+                        m.module,
+                        m.line,
+                        m.kind,
+                        m.describe(),
+                        "skipped",
+                        0.0,
+                        f"its tests take longer than --timeout {args.timeout:g} s "
+                        "unmutated",
+                        m.original,
+                        m.mutated,
+                    )
+                    results.append(res)
+                    print(f"[{i + 1}/{len(chosen)}] skipped (tests too slow) {m.module}")
+                    continue
                 target = tree / "kitejax" / m.module
                 target.write_text(apply(source, m))
                 try:
@@ -740,7 +787,16 @@ def main(argv=None) -> int:
                 finally:
                     target.write_text(source)
                 res = Result(
-                    m.key, m.module, m.line, m.kind, m.describe(), status, dt, detail
+                    m.key,
+                    m.module,
+                    m.line,
+                    m.kind,
+                    m.describe(),
+                    status,
+                    dt,
+                    detail,
+                    m.original,
+                    m.mutated,
                 )
             results.append(res)
             print(
