@@ -66,6 +66,10 @@ WEIGHTS = {
     "identify/_descent.py": 3,
     "identify/_equation_error.py": 3,
     "identify/_report.py": 0.5,  # text of the report
+    # not sampled unless named with --module: their tests (tests/systems/test_canopy.py)
+    # take about 9 minutes on a shared two-core machine, longer than --timeout
+    "systems/_canopy.py": 0,
+    "systems/_base.py": 0,
 }
 # Modules not mutated: re-exports only, or plotting/reporting text.
 SKIP_MODULES = {"__init__.py"}
@@ -586,8 +590,9 @@ def check_import(tree: pathlib.Path) -> None:
         raise SystemExit(f"the scratch copy is not the package imported: {where}")
 
 
-def sample(mutants: list[Mutant], n: int, seed: int) -> list[Mutant]:
-    """`n` mutants: a module drawn by weight, then a mutant of it at random."""
+def sample(mutants: list[Mutant], n: int, seed: int, named=False) -> list[Mutant]:
+    """`n` mutants: a module drawn by weight, then a mutant of it at random (modules
+    named on the command line weigh at least 1)."""
     rng = random.Random(seed)
     by_module: dict[str, list[Mutant]] = {}
     for m in mutants:
@@ -597,7 +602,9 @@ def sample(mutants: list[Mutant], n: int, seed: int) -> list[Mutant]:
     chosen = []
     while len(chosen) < n and any(by_module.values()):
         modules = sorted(k for k, v in by_module.items() if v)
-        weights = [WEIGHTS.get(k, 1) for k in modules]
+        weights = [max(WEIGHTS.get(k, 1), 1 if named else 0) for k in modules]
+        if not any(weights):
+            break
         k = rng.choices(modules, weights)[0]
         chosen.append(by_module[k].pop())
     return sorted(chosen, key=lambda m: (m.module, m.line))
@@ -693,7 +700,7 @@ def main(argv=None) -> int:
     candidates = [m for _, ms in modules.values() for m in ms]
     if args.line:
         candidates = [m for m in candidates if m.line in args.line]
-    chosen = sample(candidates, args.n, args.seed)
+    chosen = sample(candidates, args.n, args.seed, named=bool(args.module))
     equivalent = load_equivalent()
     exclude = args.exclude_tests or []
     previous = {}
