@@ -302,3 +302,66 @@ def test_mirror_rotation_reverses_the_end_velocity_term(sign):
     v_end = _dcm(state[3:7]) @ np.cross(state[10:13], R_A)
     eps = np.linalg.norm(p - ANCHOR) / L0 - 1.0
     np.testing.assert_allclose(T, EA * eps + c_d * (e @ v_end) / L0, rtol=1e-7)
+
+
+def test_closed_form_inverse_of_a_dense_spd_matrix():
+    from kitejax.systems._multibody import inv_spd6
+
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        A = rng.standard_normal((6, 6))
+        M = A @ A.T + 0.5 * np.eye(6)  # dense SPD, no zero entry
+        Mi = np.asarray(inv_spd6(jnp.asarray(M)))
+        np.testing.assert_allclose(Mi @ M, np.eye(6), atol=1e-10)
+        np.testing.assert_allclose(Mi, Mi.T, atol=1e-10)
+
+
+def _dcm_from_euler321(yaw, pitch, roll):
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+@pytest.mark.parametrize(
+    "direction, hint",
+    [
+        ([1.0, 2.0, -0.5], [0.0, 0.0, -1.0]),
+        ([0.3, -0.4, 0.8], [0.0, 0.0, -1.0]),
+        ([0.2, 0.1, -3.0], [0.0, 0.0, -1.0]),  # nearly along the hint: fallback hint
+        ([-1.0, 0.5, 0.2], [0.0, 1.0, 0.0]),
+    ],
+)
+def test_euler321_along_points_the_body_x_axis_along_the_direction(direction, hint):
+    angles = np.asarray(kj.euler321_along(direction, hint))
+    R = _dcm_from_euler321(*angles)  # columns: the body axes in NED
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    np.testing.assert_allclose(R[:, 0], d, atol=1e-12)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    h = np.asarray(hint, float)
+    if abs(d @ h) < 0.99:  # y in the plane of x and the hint, on the hint's side
+        assert abs(R[:, 2] @ np.cross(d, h)) == pytest.approx(
+            np.linalg.norm(np.cross(d, h))
+        )
+        assert R[:, 1] @ h > 0
+
+
+def test_link_length_adds_the_payout_of_every_winch_end():
+    thread = kj.ElasticLink(10.0, 1.0e3)
+    fixed = kj.Link(thread, kj.GroundPoint([0.0, 0.0, 0.0]), kj.BodyPoint(0))
+    L = fixed.length(3.0)
+    assert (float(L.L), float(L.L_dot), float(L.L_ddot)) == (10.0, 0.0, 0.0)
+    reel_a = kj.ReelSchedule([0.0, 10.0], [2.0, 2.0])  # 2 m/s throughout
+    reel_b = kj.ReelSchedule([0.0, 10.0], [0.0, 1.0])  # speeding up at 0.1 m/s^2
+    both = kj.Link(
+        thread,
+        kj.GroundPoint([0.0, 0.0, 0.0], reel_a),
+        kj.GroundPoint([5.0, 0, 0], reel_b),
+    )
+    L = both.length(4.0)
+    assert float(L.L) == pytest.approx(10.0 + 2.0 * 4.0 + 0.5 * 0.1 * 4.0**2)
+    assert float(L.L_dot) == pytest.approx(2.0 + 0.4)
+    assert float(L.L_ddot) == pytest.approx(0.1)
