@@ -283,6 +283,8 @@ class _Finder(ast.NodeVisitor):
         self.visit(node.value)  # the index is layout, not physics
 
     def visit_FunctionDef(self, node):
+        if "plot" in node.name or "figure" in node.name:
+            return  # drawing code: a colour or a font size is not what is measured
         for stmt in node.body:
             self.visit(stmt)
         for d in node.args.defaults + [d for d in node.args.kw_defaults if d]:
