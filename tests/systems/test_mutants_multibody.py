@@ -365,3 +365,23 @@ def test_link_length_adds_the_payout_of_every_winch_end():
     assert float(L.L) == pytest.approx(10.0 + 2.0 * 4.0 + 0.5 * 0.1 * 4.0**2)
     assert float(L.L_dot) == pytest.approx(2.0 + 0.4)
     assert float(L.L_ddot) == pytest.approx(0.1)
+
+
+def test_euler321_along_default_hint_is_up_and_the_fallback_is_north():
+    """Without a hint, body y lies in the plane of x and up, on the up side. For a
+    direction within about 8 degrees of the hint, the hint becomes north instead."""
+    d = np.array([2.0, -1.0, 0.5]) / np.linalg.norm([2.0, -1.0, 0.5])
+    R = _dcm_from_euler321(*np.asarray(kj.euler321_along(d)))
+    up = np.array([0.0, 0.0, -1.0])
+    assert R[:, 1] @ up > 0
+    assert abs(R[:, 2] @ np.cross(d, up)) == pytest.approx(
+        np.linalg.norm(np.cross(d, up))
+    )
+    d = np.array([0.05, 0.02, -1.0]) / np.linalg.norm([0.05, 0.02, -1.0])  # almost up
+    R = _dcm_from_euler321(*np.asarray(kj.euler321_along(d)))
+    north = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(R[:, 0], d, atol=1e-12)
+    assert R[:, 1] @ north > 0
+    assert abs(R[:, 2] @ np.cross(d, north)) == pytest.approx(
+        np.linalg.norm(np.cross(d, north))
+    )
