@@ -124,10 +124,7 @@ TESTS: dict[str, list[str]] = {
     "identify/_measurement.py": ["tests/identify/test_measurement.py"],
     "systems/_base.py": ["tests/systems/test_canopy.py"],
     "systems/_canopy.py": ["tests/systems/test_canopy.py"],
-    "systems/_planar.py": [
-        "tests/systems/test_planar_model.py",
-        "tests/systems/test_canopy.py",
-    ],
+    "systems/_planar.py": ["tests/systems/test_planar_model.py"],
     "systems/_planar_stability.py": ["tests/systems/test_planar_stability.py"],
     "physics/_aero.py": ["tests/physics/test_aero.py"],
     "physics/_vec.py": ["tests/physics/test_vec.py", "tests/physics/test_aero.py"],
@@ -676,6 +673,11 @@ def _parse(argv):
         help="leave out test files matching GLOB (e.g. 'tests/*/test_mutants_*': "
         "what the other tests alone catch)",
     )
+    p.add_argument(
+        "--rerun-status",
+        default="survived,skipped",
+        help="with --rerun: the statuses run again (default survived,skipped)",
+    )
     p.add_argument("--list", action="store_true", help="list the sample, run nothing")
     p.add_argument(
         "--no-baseline",
@@ -705,6 +707,7 @@ def main(argv=None) -> int:
     chosen = sample(candidates, args.n, args.seed, named=bool(args.module))
     equivalent = load_equivalent()
     exclude = args.exclude_tests or []
+    rerun_status = set(args.rerun_status.split(","))
     previous = {}
     if args.rerun:
         previous = {_rerun_key(r): r for r in json.loads(args.rerun.read_text())}
@@ -756,7 +759,7 @@ def main(argv=None) -> int:
                     m.original,
                     m.mutated,
                 )
-            elif prev is not None and prev["status"] != "survived":
+            elif prev is not None and prev["status"] not in rerun_status:
                 res = Result(
                     **{**prev, "key": m.key, "original": m.original, "mutated": m.mutated}
                 )
