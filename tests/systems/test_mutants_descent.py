@@ -186,3 +186,21 @@ def test_state_is_the_position_and_velocity_given():
     system = _system([DescentPhase("main", 6.0, "time", 1.0)])
     y = system.initial_state([1.0, 2.0, -3.0], velocity_ned=jnp.array([4.0, 5.0, 6.0]))
     np.testing.assert_array_equal(np.asarray(y), [1.0, 2.0, -3.0, 4.0, 5.0, 6.0])
+
+
+def test_two_altitude_phases_have_a_clock_each():
+    phases = [
+        DescentPhase("drogue", 1.0, "altitude", 800.0),
+        DescentPhase("main", 6.0, "altitude", 300.0),
+    ]
+    system = _system(phases)
+    assert system.state_names()[6:] == ("[drogue] clock (s)", "[main] clock (s)")
+    y = system.initial_state([0.0, 0.0, -500.0], velocity_ned=[0.0, 0.0, 10.0])
+    assert y.shape == (8,)
+    np.testing.assert_allclose(system.fractions(0.0, y), [1.0, 0.0])  # below 800 m only
+    y = system.initial_state(
+        [0.0, 0.0, -500.0], velocity_ned=[0.0, 0.0, 10.0], clocks={"drogue": 0.25}
+    )
+    np.testing.assert_allclose(system.fractions(0.0, y), [0.5, 0.0])
+    rates = np.asarray(system.vector_field(0.0, y, None))[6:]
+    np.testing.assert_allclose(rates, [1.0, 0.0], atol=1e-12)  # only the drogue's runs
