@@ -460,15 +460,18 @@ def _top_level_names(source: str) -> set[str]:
     return names
 
 
-def tests_for(module: str, source: str, exclude: list[str] = ()) -> list[str]:
+def tests_for(
+    module: str, source: str, exclude: list[str] = (), root: pathlib.Path = ROOT
+) -> list[str]:
+    """The test files of `module` in the tree `root` (the scratch copy when running)."""
     pkg = module.split("/")[0]
     names = _top_level_names(source)
-    folder = ROOT / "tests" / pkg
+    folder = root / "tests" / pkg
     auto, mutants_tests = [], []
     for f in sorted(folder.glob("test_*.py")):
         text = f.read_text()
         hit = any(n in text for n in names) or module.split("/")[1][:-3] in text
-        rel = str(f.relative_to(ROOT))
+        rel = str(f.relative_to(root))
         if f.name.startswith("test_mutants_"):
             if hit:
                 mutants_tests.append(rel)
@@ -571,6 +574,8 @@ def run_tests(tree: pathlib.Path, tests: list[str], timeout: float, cache: str):
         return "survived", dt, ""
     if proc.returncode == 5:
         return "error", dt, "no tests collected"
+    if proc.returncode == 4:  # pytest usage error: a test file is missing, ...
+        return "error", dt, out.strip().splitlines()[-1][:200] if out.strip() else ""
     failed = [ln for ln in out.splitlines() if ln.startswith(("FAILED", "ERROR"))]
     return "killed", dt, (failed[0] if failed else out.strip().splitlines()[-1])[:200]
 
@@ -743,7 +748,7 @@ def main(argv=None) -> int:
         too_slow: set[str] = set()
         for i, m in enumerate(chosen):
             source = modules[m.module][0]
-            tests = tests_for(m.module, source, exclude)
+            tests = tests_for(m.module, source, exclude, tree)
             eq = equivalent.get((m.module, m.original, m.mutated))
             prev = previous.get(_rerun_key(m))
             if eq is not None:
