@@ -669,6 +669,9 @@ def _parse(argv):
         action="append",
         help="only mutants on this line (with --module)",
     )
+    p.add_argument(
+        "--kind", action="append", help="only mutants of this kind (swap-args, ...)"
+    )
     p.add_argument("--out", type=pathlib.Path, help="output folder")
     p.add_argument("--rerun", type=pathlib.Path, help="results.json: rerun its survivors")
     p.add_argument(
@@ -709,6 +712,8 @@ def main(argv=None) -> int:
     candidates = [m for _, ms in modules.values() for m in ms]
     if args.line:
         candidates = [m for m in candidates if m.line in args.line]
+    if args.kind:
+        candidates = [m for m in candidates if m.kind in args.kind]
     chosen = sample(candidates, args.n, args.seed, named=bool(args.module))
     equivalent = load_equivalent()
     exclude = args.exclude_tests or []
