@@ -19,14 +19,17 @@ default the test files of the same subpackage that name one of the module's
 top-level names) run with `-m 'not slow' -x` under a per-mutant timeout. A mutant is
 *killed* when a test fails (or the package no longer imports), *survived* when every
 test passes, *timeout* when the run exceeds `--timeout` (counted as killed, reported
-apart). Mutants listed in `experiments/mutation_equivalent.toml` (file, original and
-mutated code, why) are *equivalent*: they change no behaviour and are not counted.
+apart), *skipped* when the module's tests take longer than `--timeout` even unmutated
+(not counted). Mutants listed in `experiments/mutation_equivalent.toml` (file,
+original and mutated code, why) are *equivalent*: they change no behaviour and are
+not counted.
 
 Writes `results.json` and `table.md` into the folder it prints,
 `experiments/out/mutation/<package>-n<n>-seed<seed>/` by default.
-`--rerun` re-runs only the survivors of an earlier `results.json` (killed mutants
-stay killed when tests are only added), which is how a new test is checked against
-the mutants it was written for.
+`--rerun` re-runs only the survivors (and skipped mutants) of an earlier
+`results.json` (killed mutants stay killed when tests are only added), which is how a
+new test is checked against the mutants it was written for. See
+`docs/development/mutation.md`.
 """
 
 from __future__ import annotations
