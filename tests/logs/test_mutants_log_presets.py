@@ -49,3 +49,17 @@ def test_altimeter_preset_defaults_load_with_a_positive_noise():
     ch = log["altitude"]
     assert ch.sigma.tolist() == [1.0]  # the documented default, 1 m
     np.testing.assert_allclose(ch.values[:, 0], [100.0, 95.0, 90.0])
+
+
+def test_telemega_either_datum_given_the_other_from_the_pad(tmp_path):
+    rows = [
+        "1,0.0,pad,85000,1400,0,32.94,-106.91,1394",
+        "1,0.4,boost,84000,1500,100,32.95,-106.92,1494",
+    ]
+    path = _telemega(tmp_path, rows)
+    log = telemega_log(path, origin_lla=[32.9, -106.9, 1390.0])
+    assert log.meta["origin_lla"] == [32.9, -106.9, 1390.0]
+    assert log.meta["ground_altitude_msl"] == 1394.0  # from the pad fix
+    log = telemega_log(path, ground_altitude_msl=1380.0)
+    assert log.meta["origin_lla"] == [32.94, -106.91, 1394.0]
+    assert log.meta["ground_altitude_msl"] == 1380.0
