@@ -39,6 +39,17 @@ DEFINITIONS = {
     "hPa": 100.0,
     "mbar": 100.0,
     "%": 0.01,
+    # the SI units themselves
+    "m": 1.0,
+    "m/s": 1.0,
+    "m/s^2": 1.0,
+    "rad": 1.0,
+    "rad/s": 1.0,
+    "Pa": 1.0,
+    "N": 1.0,
+    "kN": 1000.0,
+    "s": 1.0,
+    "1": 1.0,
 }
 
 
@@ -191,3 +202,34 @@ def test_header_without_data_rows_is_an_error_naming_the_file():
         )
     with pytest.raises(ConfigError, match=r"empty\.csv: no header or no data rows"):
         read_csv_text("\n\n", "empty.csv", loads_toml(FILTER_MAP.format(equals="[1]")))
+
+
+def test_time_stamps_are_unshifted_without_an_offset():
+    """The documented default `offset = 0.0`: a map without one, and a map built in
+    code with the defaults, keep the stamps as converted."""
+    from kitejax.logs._channel_map import ChannelMap
+
+    text = "ms,alt\n0,10\n250,9\n500,8\n"
+    cmap = loads_toml(
+        '[time]\ncolumn = "ms"\nunit = "ms"\n\n[channels.h]\nkind = "altitude"\n'
+        'columns = ["alt"]\nunits = ["m"]\n',
+        "ms.map.toml",
+    )
+    log = read_csv_text(text, "ms.csv", cmap)
+    np.testing.assert_allclose(log["h"].t, [0.0, 0.25, 0.5])
+    assert ChannelMap(path="x").time_offset == 0.0
+    assert ChannelMap(path="x").time_unit == "s"
+
+
+def test_missing_columns_message_names_the_time_column_first():
+    from kitejax._toml import ConfigError
+
+    cmap = loads_toml(
+        '[time]\ncolumn = "clock"\n\n[channels.h]\nkind = "altitude"\n'
+        'columns = ["height"]\nunits = ["m"]\n',
+        "m.map.toml",
+    )
+    with pytest.raises(ConfigError) as err:
+        read_csv_text("t,alt\n0,1\n1,2\n", "x.csv", cmap)
+    msg = str(err.value)
+    assert msg.index("'clock' (time") < msg.index("'height' (channel 'h'")

@@ -44,3 +44,9 @@ def test_output_kind_defaults_name_each_component():
     assert names == ("airspeed",) and units == ("1",)
     names, _ = default_components("output:v_body", 3)
     assert names == ("v_body[0]", "v_body[1]", "v_body[2]")
+
+
+def test_channel_repr_states_the_sample_rate():
+    ch = Channel("gps", "altitude", np.arange(11) * 0.1, np.ones((11, 1)))
+    assert "~10 Hz" in repr(ch)
+    assert "n=11" in repr(ch)

@@ -68,3 +68,21 @@ def test_unmapped_columns_are_all_listed_in_packed_comment_lines(tmp_path):
     for a, b in zip(listing[:-1], listing[1:], strict=True):
         first = b[1:].split(",")[0].strip()
         assert len(a) + len(first) + 3 > 88
+
+
+def test_quaternion_columns_make_an_attitude_channel_in_order(tmp_path):
+    n = 30
+    t = np.arange(n) * 0.1
+    ang = 0.02 * np.arange(n)
+    q = np.stack([np.cos(ang), np.zeros(n), np.zeros(n), np.sin(ang)], axis=1)
+    lines = ["time,q2,q0,q3,q1"]  # any column order
+    for i in range(n):
+        lines.append(
+            f"{t[i]:.2f},{q[i, 2]:.6f},{q[i, 0]:.6f},{q[i, 3]:.6f},{q[i, 1]:.6f}"
+        )
+    path = tmp_path / "quat.csv"
+    path.write_text("\n".join(lines) + "\n")
+    tm = map_template(path)
+    channels = tomllib.loads(tm.text.replace("TODO", "0"))["channels"]
+    (table,) = [c for c in channels.values() if c.get("kind") == "attitude_quat"]
+    assert table["columns"] == ["q0", "q1", "q2", "q3"]
