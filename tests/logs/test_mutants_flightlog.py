@@ -50,3 +50,8 @@ def test_channel_repr_states_the_sample_rate():
     ch = Channel("gps", "altitude", np.arange(11) * 0.1, np.ones((11, 1)))
     assert "~10 Hz" in repr(ch)
     assert "n=11" in repr(ch)
+
+
+def test_channel_repr_of_a_single_sample_has_no_rate():
+    ch = Channel("one", "altitude", np.array([3.0]), np.ones((1, 1)))
+    assert "~nan Hz" in repr(ch) and "n=1" in repr(ch)
