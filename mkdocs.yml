@@ -117,6 +117,8 @@ nav:
       - Estimator: model/estimator.md
   - Benchmarks: benchmarks.md
   - References: references.md
+  - Development:
+      - Mutation testing: development/mutation.md
   - API reference:
       - Top level: api/core.md
       - Physics: api/physics.md
