@@ -182,6 +182,7 @@ from .logs._log_presets import (
 
 # fitting
 # isort: split
+from .identify._adequacy import Adequacy, ChannelAdequacy, adequacy, format_adequacy
 from .identify._equation_error import (
     canopy_states_from_log,
     equation_error_start,

@@ -57,7 +57,10 @@ itself, which then stays at its start value unless freed) with a note saying whi
 symmetry is lost, and `--tie 'lambda_26=-lambda_35'` adds or replaces one.
 
 Exit code: 0 converged, 1 finished without convergence (the report is still written,
-for the best iterate), 2 bad input.
+for the best iterate), 2 bad input, 3 converged but the model does not explain the
+data (a channel's residual far above its stated noise, see
+`kitejax.identify._adequacy`; the report is written and the verdict printed as one
+line; `--allow-misfit` makes it 0).
 """
 
 from __future__ import annotations
@@ -518,7 +521,24 @@ def fit_command(args: argparse.Namespace) -> int:
     paths.update(after_fit(result, args, truths, held, out, inputs))
     _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
     print(f"wrote {', '.join(sorted(paths.values()))}")
-    return 0 if result.converged else 1
+    return _exit_code(result, bool(getattr(args, "allow_misfit", False)))
+
+
+def _exit_code(result, allow_misfit: bool) -> int:
+    """0 converged and adequate, 1 not converged, 3 converged but the model does not
+    explain the data (0 with `--allow-misfit`); the misfit as one line on stderr."""
+    if not result.converged:
+        return 1
+    if not result.misfit:
+        return 0
+    what = (
+        "accepted (--allow-misfit)"
+        if allow_misfit
+        else "exit code 3; --allow-misfit accepts it"
+    )
+    print(f"kitejax fit: {result.status}, but {result.adequacy.summary} ({what})",
+          file=sys.stderr)  # fmt: skip
+    return 0 if allow_misfit else 3
 
 
 # -- issue 9 (lambda_16 helper): --profile NAME... ------------------------------------

@@ -125,6 +125,12 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
+    fi.add_argument(
+        "--allow-misfit",
+        action="store_true",
+        help="exit 0 (not 3) when the fit converged but the model does not explain "
+        "a channel (the verdict is still printed and written to fit.json)",
+    )
     # issue 9 (lambda_16 helper): --profile NAME... (profile-likelihood intervals)
     from ._fit import add_profile_arguments
 

@@ -2,6 +2,10 @@
 the output-error fit, uncertainty, equation-error start, profile likelihood, report.
 """
 
+from ._adequacy import Adequacy as Adequacy
+from ._adequacy import ChannelAdequacy as ChannelAdequacy
+from ._adequacy import adequacy as adequacy
+from ._adequacy import format_adequacy as format_adequacy
 from ._equation_error import canopy_states_from_log as canopy_states_from_log
 from ._equation_error import equation_error_start as equation_error_start
 from ._equation_error import equation_error_values as equation_error_values
@@ -46,7 +50,7 @@ from ._virtual import parse_sensors as parse_sensors
 
 # -- validation, predict, recovery (practice) --
 # isort: split
-# point-mass descent (issue 13)
+# point-mass descent
 from ._descent import descent_record as descent_record
 from ._descent import descent_report as descent_report
 from ._descent import landing_from_fit as landing_from_fit
@@ -62,6 +66,6 @@ from ._validate import truth_comparison as truth_comparison
 from ._validate import validate as validate
 from ._validate import write_validation as write_validation
 
-# -- issue 10 (calib helper): named weak parameter combinations --
+# -- named weak parameter combinations --
 # isort: split
 from ._uncertainty import weak_combinations as weak_combinations

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..systems._base import AbstractSystem
+from ._adequacy import Adequacy, adequacy
 from ._equation_error import equation_error_start
 from ._parameters import (
     ParameterSpec,
@@ -139,7 +140,17 @@ class FitResult:
     - `on_bound`: per free parameter `"lower"`, `"upper"` or None: the estimate sits
       on that bound (within 0.1 standard errors, or 1e-3 of its start distance).
     - `warnings`: what the fit noticed beyond identifiability: broken ties, estimates
-      on a bound, an initial state far from the log.
+      on a bound, an initial state far from the log, a model that does not explain a
+      channel.
+    - `adequacy`: the model-adequacy table ([`Adequacy`][kitejax.identify.Adequacy]):
+      per record, channel and component the residual RMS against the *stated* noise
+      and the fitted one, R^2, Theil's coefficient and the whiteness of the
+      residuals, with the verdict. `misfit` is True when some channel is not
+      explained; `status` stays the optimiser's (`"converged"` means the optimiser
+      converged), `verdict` combines the two (`"misfit"` for a converged fit whose
+      model does not explain the data), and `message` then ends with the adequacy
+      summary ("...; but the model does not explain gnss_pos north: RMS 91.6 m
+      against the stated 0.8 m").
     """
 
     names: list[str]
@@ -170,10 +181,23 @@ class FitResult:
     ties: dict[str, str] = dataclasses.field(default_factory=dict)
     on_bound: list = dataclasses.field(default_factory=list)
     warnings: list[str] = dataclasses.field(default_factory=list)
+    adequacy: Adequacy | None = None
 
     @property
     def converged(self) -> bool:
+        """The optimiser converged (whether or not the model explains the data)."""
         return self.status == "converged"
+
+    @property
+    def misfit(self) -> bool:
+        """The model does not explain some channel (see `adequacy`)."""
+        return self.adequacy is not None and self.adequacy.misfit
+
+    @property
+    def verdict(self) -> str:
+        """`status`, except `"misfit"` for a converged fit whose model does not
+        explain the data (a fit that did not converge keeps its status)."""
+        return "misfit" if self.converged and self.misfit else self.status
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -273,7 +297,12 @@ def fit(
       given start values.
     - `uncertainty`: run `kitejax.identify._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
-      result with a non-converged status.
+      result with a non-converged status. A converged fit whose model does not
+      explain the data (`FitResult.misfit`, see `kitejax.identify._adequacy`) is not
+      an error: it always warns ([`FitWarning`][], with or without `throw`), says so
+      in `message` and `warnings`, and is returned; check `result.misfit` or
+      `result.verdict` in scripts (turn the warning into an error with
+      `warnings.simplefilter("error", kitejax.FitWarning)`).
     - `ties`: preset ties between system parameters (see
       `kitejax.identify._parameters.resolve_ties`): `None` (default) keeps the
       system's (freeing `lambda_22` of an axisymmetric apparent mass moves
@@ -850,10 +879,24 @@ def _finish(result: FitResult, st: _Progress, opts: _FitOptions, notes, evals_st
     physical = result.extra["problem"].unknowns[: result.n_physical]
     result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
     result.warnings = notes + bound_notes
+    _judge_adequacy(result)
     result.wall_time = time.perf_counter() - t_start
     if opts.throw and result.status != "converged":
         raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
     return result
+
+
+def _judge_adequacy(result: FitResult) -> None:
+    """Stage: the adequacy table and verdict (`kitejax.identify._adequacy`). The misfit
+    of a converged fit is added to the message and the warnings and warned about as a
+    [`FitWarning`][] (a fit that did not converge says so already)."""
+    result.adequacy = adequacy(result)
+    if not (result.adequacy.misfit and result.converged):
+        return
+    text = result.adequacy.summary
+    result.message = f"{result.message}; but {text}"
+    result.warnings.append(text)
+    warnings.warn(f"{result.status}, but {text}", FitWarning, stacklevel=4)
 
 
 def _free_list(system, free, free_initial: bool) -> list:

@@ -7,6 +7,11 @@ Per-channel fit metrics (each component separately, over the samples present):
 - Theil inequality coefficient `TIC = RMS(e) / (sqrt(mean z^2) + sqrt(mean y^2))`
   (0 = perfect, 1 = no agreement; below ~0.3 is usually called a good match).
 
+`fit.json` also holds the model-adequacy table and verdict (`"adequacy"`, `"misfit"`,
+`"verdict"`; see `kitejax.identify._adequacy`): the residual RMS of every channel
+component against its *stated* noise, R^2, Theil's coefficient, the whiteness of the
+residuals, and which channels the model does not explain.
+
 Everything is written atomically (`kitejax._atomic`), and an output may never be one of
 the inputs.
 """
@@ -20,6 +25,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from ._adequacy import adequacy, format_adequacy
 from ._fitted import fitted_values
 from ._uncertainty import autocorrelation
 
@@ -63,8 +69,11 @@ def _f(x):
 def fit_summary(result, *, inputs: dict | None = None) -> dict:
     """The content of `fit.json` as a plain dict."""
     u = result.uncertainty
+    adq = _adequacy_of(result)
     out = dict(
         status=result.status,
+        verdict="misfit" if result.converged and adq.misfit else result.status,
+        misfit=adq.misfit,
         message=result.message,
         converged=result.converged,
         cost=_f(result.cost),
@@ -80,6 +89,7 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
         parameters=_parameter_rows(result),
         warnings=list(result.warnings),
         channels=_channel_rows(result),
+        adequacy=_jsonable_tree(adq.as_dict()),
         convergence_log=[{k: _jsonable(v) for k, v in h.items()} for h in result.history],
     )
     if u is not None:
@@ -95,6 +105,22 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
     # that `kitejax predict` rebuilds the fitted model whatever the free names were.
     out["fitted"] = fitted_values(result)
     return out
+
+
+def _adequacy_of(result):
+    """The fit's adequacy table (computed here for a result that has none, e.g. one
+    pickled by an older kitejax)."""
+    adq = getattr(result, "adequacy", None)
+    return adq if adq is not None else adequacy(result)
+
+
+def _jsonable_tree(x):
+    """JSON-safe copy of nested dicts/lists/tuples (non-finite floats as null)."""
+    if isinstance(x, dict):
+        return {k: _jsonable_tree(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable_tree(v) for v in x]
+    return _jsonable(x)
 
 
 def _parameter_rows(result) -> list[dict]:
@@ -235,7 +261,8 @@ def format_table(result) -> str:
             lines.append(f"{name:<{w}}  {v:>13.6g}  {start:>11.5g}{mark}")
     for t in result.ties.values():
         lines.append(f"tie: {t}")
-    lines.append("")
+    adq = _adequacy_of(result)
+    lines += ["", format_adequacy(adq), ""]
     lines.append(
         f"status: {result.status} ({result.message}); {result.n_iterations} iterations, "
         f"{result.n_evaluations} model evaluations, {result.wall_time:.1f} s"
@@ -245,7 +272,10 @@ def format_table(result) -> str:
         for wmsg in u.warnings:
             lines.append(f"warning: {wmsg}")
     for wmsg in result.warnings:
-        lines.append(f"warning: {wmsg}")
+        if wmsg != adq.summary:  # the verdict has its own line below
+            lines.append(f"warning: {wmsg}")
+    if adq.misfit:
+        lines.append(f"misfit: {result.status}, but {adq.summary}")
     return "\n".join(lines)
 
 
