@@ -107,12 +107,15 @@ class ChannelAdequacy:
     coloured: bool
     explained: bool
     reasons: tuple[str, ...] = ()
+    single: bool = False
 
     @property
     def label(self) -> str:
-        """`channel component` (with the record for a joint fit's later records)."""
+        """`channel component` (the channel alone for a one-component channel; with
+        the record for a joint fit's later records)."""
         rec = f" (record {self.record})" if self.record else ""
-        return f"{self.channel} {self.component}{rec}"
+        comp = "" if self.single else f" {self.component}"
+        return f"{self.channel}{comp}{rec}"
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -226,7 +229,8 @@ def component_adequacy(z, y, e, w, *, stated, sigma_fit, **labels) -> ChannelAde
     it, e.g. wrapped angles), `w` the residual as the fit weighs it (whitened for a
     stated Gauss-Markov part), all (N,) with NaN at gaps; `stated` the stated sigma
     (or None), `sigma_fit` the fit's level; `labels`: `record`, `channel`,
-    `component`, `unit`, `sigma_source`.
+    `component`, `unit`, `sigma_source` and optionally `single` (a one-component
+    channel).
     """
     z, y, e, w = (np.asarray(a, float) for a in (z, y, e, w))
     ok = np.isfinite(z) & np.isfinite(y) & np.isfinite(e) & np.isfinite(w)
@@ -331,6 +335,7 @@ def adequacy(result) -> Adequacy:
                         component=ch.components[j],
                         unit=ch.units[j],
                         sigma_source=source,
+                        single=ch.dim == 1,
                     )
                 )
     bad = sorted((r for r in rows if not r.explained), key=_severity, reverse=True)

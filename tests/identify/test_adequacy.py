@@ -233,7 +233,7 @@ def test_a_missing_term_is_a_misfit_that_noise_reestimation_does_not_hide(misfit
     # the re-estimated noise has absorbed the misfit; the stated one has not
     assert v.sigma_fit == pytest.approx(v.rms, rel=0.05)
     assert v.ratio > RMS_FACTOR and v.rms > RMS_FACTOR * 0.02 and not v.explained
-    assert "but the model does not explain v v: RMS" in misfit.message
+    assert "but the model does not explain v: RMS" in misfit.message
     assert "against the stated 0.02" in misfit.message
     assert misfit.adequacy.summary in misfit.warnings
 
@@ -249,17 +249,18 @@ def test_fit_json_and_table_carry_the_verdict(misfit, good_fit, tmp_path):
     d = fit_summary(misfit)
     assert d["status"] == "converged" and d["verdict"] == "misfit" and d["misfit"] is True
     adq = d["adequacy"]
-    assert adq["misfit"] is True and "does not explain v v" in adq["summary"]
+    assert adq["misfit"] is True and "does not explain v" in adq["summary"]
     assert adq["criteria"]["rms_factor"] == RMS_FACTOR
     rows = {(r["channel"], r["component"]): r for r in adq["channels"]}
     assert rows[("v", "v")]["explained"] is False and rows[("v", "v")]["reasons"]
     assert rows[("v", "v")]["sigma_stated"] == 0.02 and rows[("x", "x")]["explained"]
     table = format_table(misfit)
     assert "NOT EXPLAINED" in table and "RMS/stated" in table
-    assert "misfit: converged, but the model does not explain v v" in table
+    assert "misfit: converged, but the model does not explain v" in table
     assert table.count("does not explain") == 2  # status line and the misfit line
     paths = write_report(misfit, tmp_path, plots=False)
-    on_disk = json.loads(open(paths["fit.json"]).read())
+    with open(paths["fit.json"]) as f:
+        on_disk = json.load(f)
     assert on_disk["misfit"] is True and on_disk["adequacy"]["channels"]
     g = fit_summary(good_fit)
     assert g["verdict"] == "converged" and g["misfit"] is False
