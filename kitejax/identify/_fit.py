@@ -151,6 +151,9 @@ class FitResult:
       model does not explain the data), and `message` then ends with the adequacy
       summary ("...; but the model does not explain gnss_pos north: RMS 91.6 m
       against the stated 0.8 m").
+    - `fixed`: the system parameters the fit held at their given values (neither
+      free nor tied to a free one): the standard errors and every spread derived
+      from them leave their uncertainty out.
     """
 
     names: list[str]
@@ -182,6 +185,7 @@ class FitResult:
     on_bound: list = dataclasses.field(default_factory=list)
     warnings: list[str] = dataclasses.field(default_factory=list)
     adequacy: Adequacy | None = None
+    fixed: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def converged(self) -> bool:
@@ -856,7 +860,16 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
         for u in unknowns
         if u.tied
     }
+    result.fixed = _fixed_names(root_fin.system, unknowns)
     return result
+
+
+def _fixed_names(system, unknowns) -> list[str]:
+    """The system parameters that are neither free nor tied to a free one."""
+    moved = {u.name for u in unknowns} | {n for u in unknowns for n in dict(u.tied)}
+    refs = getattr(system, "parameter_refs", None)
+    names = list(refs()) if refs is not None else []
+    return [n for n in names if n not in moved]
 
 
 def _finish(result: FitResult, st: _Progress, opts: _FitOptions, notes, evals_start,

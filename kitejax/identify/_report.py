@@ -87,6 +87,7 @@ def fit_summary(result, *, inputs: dict | None = None) -> dict:
             for k, r in enumerate(result.records)
         ],
         parameters=_parameter_rows(result),
+        fixed_parameters=list(getattr(result, "fixed", [])),
         warnings=list(result.warnings),
         channels=_channel_rows(result),
         adequacy=_jsonable_tree(adq.as_dict()),
@@ -261,6 +262,16 @@ def format_table(result) -> str:
             lines.append(f"{name:<{w}}  {v:>13.6g}  {start:>11.5g}{mark}")
     for t in result.ties.values():
         lines.append(f"tie: {t}")
+    fixed = list(getattr(result, "fixed", []))
+    if fixed:
+        shown = ", ".join(fixed[:8]) + (
+            f", ... ({len(fixed) - 8} more)" if len(fixed) > 8 else ""
+        )
+        lines.append(
+            f"held at their given values, so not in the standard errors: "
+            f"{len(fixed)} system parameter{'s' * (len(fixed) != 1)} ({shown}; "
+            f"all in fit.json)"
+        )
     adq = _adequacy_of(result)
     lines += ["", format_adequacy(adq), ""]
     lines.append(

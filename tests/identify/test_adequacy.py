@@ -226,6 +226,13 @@ def test_a_correct_model_is_adequate(good_fit):
     assert "does not explain" not in good_fit.message
 
 
+def test_the_parameters_held_fixed_are_named(good_fit):
+    # Forced has c0, c1, k; c0 and c1 are free: k is held at its given value
+    assert good_fit.fixed == ["k"]
+    assert fit_summary(good_fit)["fixed_parameters"] == ["k"]
+    assert "not in the standard errors: 1 system parameter (k;" in format_table(good_fit)
+
+
 def test_a_missing_term_is_a_misfit_that_noise_reestimation_does_not_hide(misfit):
     assert misfit.status == "converged" and misfit.converged  # the optimiser did converge
     assert misfit.misfit and misfit.verdict == "misfit"
