@@ -126,6 +126,8 @@ def test_predict_landing_nominal_matches_a_plain_simulation():
 @pytest.mark.slow
 # the GPS altitude is ~200 m off the barometric height at the start (fitted as a bias)
 @pytest.mark.filterwarnings("ignore:record 0. the initial position")
+# the point mass explains the barometric height, not the GPS track (see below)
+@pytest.mark.filterwarnings("ignore:converged, but the model does not explain gps")
 def test_prometheus_drogue_and_main_drag_areas(shared_data, tmp_path):
     """The bundled Prometheus fit (one CLI command). Bounds from the physics: the
     steady-descent drag area 2 m g / (rho v^2) with the ISA density above the
@@ -158,7 +160,16 @@ def test_prometheus_drogue_and_main_drag_areas(shared_data, tmp_path):
             "--no-plot",
         ]
     )
-    assert rc == 0
+    # Converged, but a misfit (exit 3): the GPS residuals are 16-18 times the map's
+    # stated 2/2/4 m (the one-direction power-law wind and the GPS altitude's 6 %
+    # scale against the ISA-converted barometric height), while the barometric
+    # height is explained.
+    assert rc == 3
+    fj = json.loads((out / "fit.json").read_text())
+    assert fj["status"] == "converged" and fj["verdict"] == "misfit"
+    rows = fj["adequacy"]["channels"]
+    assert all(r["explained"] for r in rows if r["channel"] == "height")
+    assert not all(r["explained"] for r in rows if r["channel"] == "gps")
     isa = kj.ISA(h_ground_msl=1394.0)
 
     def cds(v, h):
