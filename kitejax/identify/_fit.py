@@ -105,7 +105,8 @@ __all__ = [
 
 class FitWarning(UserWarning):
     """Something a fit noticed and went on with: a broken preset tie, an estimate on a
-    bound, an initial state far from the log (also in `FitResult.warnings`)."""
+    bound, an initial state far from the log, a model that does not explain a channel
+    (also in `FitResult.warnings`)."""
 
 
 class FitError(RuntimeError):
@@ -149,8 +150,8 @@ class FitResult:
       explained; `status` stays the optimiser's (`"converged"` means the optimiser
       converged), `verdict` combines the two (`"misfit"` for a converged fit whose
       model does not explain the data), and `message` then ends with the adequacy
-      summary ("...; but the model does not explain gnss_pos north: RMS 91.6 m
-      against the stated 0.8 m").
+      summary ("...; but the model does not explain gnss_pos N: RMS 91.6 m against
+      the stated 0.854 m; ...").
     - `fixed`: the system parameters the fit held at their given values (neither
       free nor tied to a free one): the standard errors and every spread derived
       from them leave their uncertainty out.
