@@ -148,13 +148,14 @@ def test_time_scale_off_by_1000(planar, factor):
 
 
 def test_too_few_free_parameters(planar):
-    # Only C_T free, the normal-force slope and the apparent inertia left at values
-    # 40 % and 50 % off (the planar analogue of the canopy fit with three free).
+    # Only C_T and the gyro bias free, the normal-force slope and the apparent
+    # inertia left at values 40 % and 50 % off (the planar analogue of the canopy
+    # fit with three free).
     system, log, y0, controls = planar
     wrong = system.with_parameters(
         ["dCN_dalpha", "I_a"], np.array([-0.676 * 0.6, 2.1068943 * 1.5])
     )
-    res = _misfit(wrong, FitRecord(log, y0, controls=controls), ["C_T"])
+    res = _misfit(wrong, FitRecord(log, y0, controls=controls), FREE)
     assert _worst(res).channel in ("theta", "omega")
 
 
