@@ -38,6 +38,8 @@ def _load(folder, system_file="system.toml"):
     system = load_system(doc)
     log = load_log(str(folder))
     y0, t0, _, controls = record_start(system, doc, {}, log, str(folder))
+    if t0 is not None:  # as `kitejax fit` does
+        log = log.restrict(t0, log.span()[1])
     return system, log, y0, t0, controls
 
 
