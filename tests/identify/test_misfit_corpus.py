@@ -235,7 +235,7 @@ README_FREE = ["C_x[const]", "C_y[const]", "m_z[const]", "lambda_11", "lambda_26
                "accel.bias[0]", "accel.bias[1]", "accel.bias[2]"]  # fmt: skip
 
 
-@pytest.mark.slow  # ~90 s CPU, 10 min wall on 2 loaded cores
+@pytest.mark.slow  # 17 min wall on 2 cores at load 17 (one canopy compilation)
 def test_canopy_duplicated_gyro_column(canopy_design):
     # The channel map names the roll-rate column twice (columns = ["gyro_p",
     # "gyro_p", "gyro_r"]): the q channel holds p.
