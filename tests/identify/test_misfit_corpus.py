@@ -211,7 +211,7 @@ def canopy_design():
     return _load(CANOPY, "design.toml")
 
 
-@pytest.mark.slow  # ~60 s CPU (compilation), 6 min wall on 2 loaded cores
+@pytest.mark.slow  # 8 min wall on 2 cores at load 15 (one canopy compilation)
 def test_canopy_with_three_free_and_the_rest_at_design_values(canopy_design):
     # Three parameters free, the other two aerodynamic/apparent-mass values and the
     # IMU biases left at their design values: lambda_11 comes out 31 standard errors
