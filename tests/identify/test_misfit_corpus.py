@@ -272,7 +272,7 @@ def _cli_fit_is_adequate(tmp_path, capsys, folder, system_file, free=()):
     return d
 
 
-@pytest.mark.slow  # the main README's fit: ~60 s CPU, 10 min wall on 2 loaded cores
+@pytest.mark.slow  # the main README's fit: 2.5 min wall on 2 cores at load 8
 def test_canopy_readme_fit_is_adequate(tmp_path, capsys):
     _cli_fit_is_adequate(tmp_path, capsys, CANOPY, "design.toml", README_FREE)
 
