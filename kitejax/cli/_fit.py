@@ -65,7 +65,10 @@ itself, which then stays at its start value unless freed) with a note saying whi
 symmetry is lost, and `--tie 'lambda_26=-lambda_35'` adds or replaces one.
 
 Exit code: 0 converged, 1 finished without convergence (the report is still written,
-for the best iterate), 2 bad input or an operating-system error, 130 interrupted.
+for the best iterate), 2 bad input or an operating-system error, 3 converged but the
+model does not explain the data (a channel's residual far above its stated noise, see
+`kitejax.identify._adequacy`, or a descent check's misfit; the report is written and the
+verdict printed as one line; `--allow-misfit` makes it 0), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -717,10 +720,30 @@ def fit_command(args: argparse.Namespace) -> int:
     paths.update(after_fit(result, args, truths, held, out, inputs))
     _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
     print(f"wrote {', '.join(sorted(paths.values()))}")
+    descent_misfit = descent is not None and descent.get("status") == "misfit"
+    allow = bool(getattr(args, "allow_misfit", False))
+    return _exit_code(result, allow, descent_misfit)
+
+
+def _exit_code(result, allow_misfit: bool, descent_misfit: bool = False) -> int:
+    """0 converged and adequate, 1 not converged, 3 converged but the model does not
+    explain the data (0 with `--allow-misfit`); the misfit as one line on stderr."""
     if not result.converged:
         return 1
-    misfit = descent is not None and descent.get("status") == "misfit"
-    return 3 if misfit and not getattr(args, "allow_misfit", False) else 0
+    if not (result.misfit or descent_misfit):
+        return 0
+    what = (
+        "accepted (--allow-misfit)"
+        if allow_misfit
+        else "exit code 3; --allow-misfit accepts it"
+    )
+    why = (
+        result.adequacy.summary
+        if result.misfit
+        else "the descent checks find a misfit (the 'misfit:' lines above)"
+    )
+    print(f"kitejax fit: {result.status}, but {why} ({what})", file=sys.stderr)
+    return 0 if allow_misfit else 3
 
 
 # -- issue 9 (lambda_16 helper): --profile NAME... ------------------------------------

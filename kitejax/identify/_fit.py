@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..systems._base import AbstractSystem
+from ._adequacy import Adequacy, adequacy
 from ._equation_error import equation_error_start
 from ._parameters import (
     ParameterSpec,
@@ -104,7 +105,8 @@ __all__ = [
 
 class FitWarning(UserWarning):
     """Something a fit noticed and went on with: a broken preset tie, an estimate on a
-    bound, an initial state far from the log (also in `FitResult.warnings`)."""
+    bound, an initial state far from the log, a model that does not explain a channel
+    (also in `FitResult.warnings`)."""
 
 
 class FitError(RuntimeError):
@@ -139,7 +141,20 @@ class FitResult:
     - `on_bound`: per free parameter `"lower"`, `"upper"` or None: the estimate sits
       on that bound (within 0.1 standard errors, or 1e-3 of its start distance).
     - `warnings`: what the fit noticed beyond identifiability: broken ties, estimates
-      on a bound, an initial state far from the log.
+      on a bound, an initial state far from the log, a model that does not explain a
+      channel.
+    - `adequacy`: the model-adequacy table ([`Adequacy`][kitejax.identify.Adequacy]):
+      per record, channel and component the residual RMS against the *stated* noise
+      and the fitted one, R^2, Theil's coefficient and the whiteness of the
+      residuals, with the verdict. `misfit` is True when some channel is not
+      explained; `status` stays the optimiser's (`"converged"` means the optimiser
+      converged), `verdict` combines the two (`"misfit"` for a converged fit whose
+      model does not explain the data), and `message` then ends with the adequacy
+      summary ("...; but the model does not explain gnss_pos N: RMS 91.6 m against
+      the stated 0.854 m; ...").
+    - `fixed`: the system parameters the fit held at their given values (neither
+      free nor tied to a free one): the standard errors and every spread derived
+      from them leave their uncertainty out.
     """
 
     names: list[str]
@@ -170,10 +185,24 @@ class FitResult:
     ties: dict[str, str] = dataclasses.field(default_factory=dict)
     on_bound: list = dataclasses.field(default_factory=list)
     warnings: list[str] = dataclasses.field(default_factory=list)
+    adequacy: Adequacy | None = None
+    fixed: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def converged(self) -> bool:
+        """The optimiser converged (whether or not the model explains the data)."""
         return self.status == "converged"
+
+    @property
+    def misfit(self) -> bool:
+        """The model does not explain some channel (see `adequacy`)."""
+        return self.adequacy is not None and self.adequacy.misfit
+
+    @property
+    def verdict(self) -> str:
+        """`status`, except `"misfit"` for a converged fit whose model does not
+        explain the data (a fit that did not converge keeps its status)."""
+        return "misfit" if self.converged and self.misfit else self.status
 
     def value(self, name: str) -> float:
         return float(self.values[self.names.index(name)])
@@ -273,7 +302,12 @@ def fit(
       given start values.
     - `uncertainty`: run `kitejax.identify._uncertainty.analyse` on the result.
     - `throw`: raise [`FitError`][] (carrying the best result) instead of returning a
-      result with a non-converged status.
+      result with a non-converged status. A converged fit whose model does not
+      explain the data (`FitResult.misfit`, see `kitejax.identify._adequacy`) is not
+      an error: it always warns ([`FitWarning`][], with or without `throw`), says so
+      in `message` and `warnings`, and is returned; check `result.misfit` or
+      `result.verdict` in scripts (turn the warning into an error with
+      `warnings.simplefilter("error", kitejax.FitWarning)`).
     - `ties`: preset ties between system parameters (see
       `kitejax.identify._parameters.resolve_ties`): `None` (default) keeps the
       system's (freeing `lambda_22` of an axisymmetric apparent mass moves
@@ -827,7 +861,16 @@ def _final_result(setup: _Setup, st: _Progress, opts: _FitOptions, free) -> FitR
         for u in unknowns
         if u.tied
     }
+    result.fixed = _fixed_names(root_fin.system, unknowns)
     return result
+
+
+def _fixed_names(system, unknowns) -> list[str]:
+    """The system parameters that are neither free nor tied to a free one."""
+    moved = {u.name for u in unknowns} | {n for u in unknowns for n in dict(u.tied)}
+    refs = getattr(system, "parameter_refs", None)
+    names = list(refs()) if refs is not None else []
+    return [n for n in names if n not in moved]
 
 
 def _finish(result: FitResult, st: _Progress, opts: _FitOptions, notes, evals_start,
@@ -850,10 +893,24 @@ def _finish(result: FitResult, st: _Progress, opts: _FitOptions, notes, evals_st
     physical = result.extra["problem"].unknowns[: result.n_physical]
     result.on_bound, bound_notes = bound_flags(physical, result.values, u_std)
     result.warnings = notes + bound_notes
+    _judge_adequacy(result)
     result.wall_time = time.perf_counter() - t_start
     if opts.throw and result.status != "converged":
         raise FitError(f"fit did not converge: {result.status}: {result.message}", result)
     return result
+
+
+def _judge_adequacy(result: FitResult) -> None:
+    """Stage: the adequacy table and verdict (`kitejax.identify._adequacy`). The misfit
+    of a converged fit is added to the message and the warnings and warned about as a
+    [`FitWarning`][] (a fit that did not converge says so already)."""
+    result.adequacy = adequacy(result)
+    if not (result.adequacy.misfit and result.converged):
+        return
+    text = result.adequacy.summary
+    result.message = f"{result.message}; but {text}"
+    result.warnings.append(text)
+    warnings.warn(f"{result.status}, but {text}", FitWarning, stacklevel=4)
 
 
 def _free_list(system, free, free_initial: bool) -> list:
