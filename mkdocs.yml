@@ -91,7 +91,9 @@ nav:
   - Flight logs:
       - Logs and channel maps: logs/index.md
       - Load-time checks: logs/checks.md
-  - Fitting: fitting/index.md
+  - Fitting:
+      - Fitting a record: fitting/index.md
+      - Model adequacy: fitting/adequacy.md
   - Monte Carlo and sensitivity: studies.md
   - Command line:
       - Commands: cli/index.md
