@@ -8,7 +8,7 @@ fits lose accuracy in it.
 
 from ._atomic import atomic_savefig, atomic_write_text
 from ._toml import ConfigError, load_toml
-from .analysis._simulate import Trajectory, simulate
+from .analysis._simulate import SimulationError, Trajectory, simulate
 from .config._system_file import load_system
 from .systems._base import AbstractSystem, ParamRef
 

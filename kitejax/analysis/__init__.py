@@ -41,6 +41,7 @@ from ._sensitivity import LocalSensitivity as LocalSensitivity
 from ._sensitivity import local_sensitivities as local_sensitivities
 from ._sensitivity import nominal_values as nominal_values
 from ._sensitivity import tornado as tornado
+from ._simulate import SimulationError as SimulationError
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
 from ._sobol import SobolIndices as SobolIndices

@@ -36,7 +36,7 @@ from ..systems._base import AbstractSystem
 from ._lockstep import check_times, lockstep_dp5
 from ._lockstep_w import check_w_options, lockstep_w
 from ._lockstep_w_sparse import compressed_jacobian, stiff_structure
-from ._simulate import Trajectory, simulate
+from ._simulate import Trajectory, flagging, simulate
 
 __all__ = ["batch_parameters", "simulate_ensemble"]
 
@@ -142,8 +142,10 @@ def simulate_ensemble(
       `max_steps`, `adjoint`, `solver`, ...).
 
     **Returns:** a [`Trajectory`][] with a leading member axis on every field;
-    `success[b]` says whether member `b` finished (read it: failures are not raised).
+    `success[b]` says whether member `b` finished (read it: failures are not raised,
+    a failed member is flagged and the others go on; `throw` is not an option here).
     """
+    vmap_kwargs = flagging(simulate_kwargs, "simulate_ensemble")
     y0s = jnp.asarray(y0s, dtype=float)
     n = _batch_size(systems_batched, y0s)
     if y0s.ndim == 1:
@@ -189,7 +191,7 @@ def simulate_ensemble(
             sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, n_dev, opts
         )
     elif method == "vmap":
-        out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, simulate_kwargs)
+        out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, vmap_kwargs)
     else:
         raise ValueError(
             f"method must be 'vmap' or 'lockstep' or 'lockstep_w', got {method!r}"

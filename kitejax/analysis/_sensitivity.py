@@ -33,7 +33,7 @@ import numpy as np
 from ..systems._base import AbstractSystem
 from ._quantities import quantities, quantity_names
 from ._release import RELEASE_PREFIX, apply_release, check_release_names, release_values
-from ._simulate import simulate
+from ._simulate import flagging, simulate
 
 __all__ = ["LocalSensitivity", "local_sensitivities", "nominal_values", "tornado"]
 
@@ -153,7 +153,7 @@ def local_sensitivities(
     if vb.shape[1] != len(names):
         raise ValueError(f"values must have {len(names)} columns for {list(names)}, "
                          f"got shape {values.shape}")  # fmt: skip
-    kw = dict(simulate_kwargs)
+    kw = flagging(simulate_kwargs, "local_sensitivities")
     kw["adjoint"] = "forward" if mode == "forward" else "recursive"
     q, J, ok = _jacobians(system, jnp.asarray(y0, float), vb, jnp.asarray(t0, float),
                           jnp.asarray(t1, float), controls, kw, names, qnames, mode,

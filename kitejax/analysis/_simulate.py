@@ -3,8 +3,11 @@
 Integrates `system.vector_field` with diffrax (adaptive Tsit5 by default, float64
 tolerances), saves at requested times, ends the run at ground impact through a
 differentiable `diffrax.Event` (root found by Newton, so d(t_impact)/d(theta) is exact),
-and reports a result status instead of raising (so one failing ensemble member under
-vmap is flagged and the batch goes on).
+and raises a [`SimulationError`][] naming the reason when the solve fails (max_steps
+reached, a non-finite state, a failed implicit or event solve), as diffrax does.
+`throw=False` returns the partial trajectory with `success=False` instead: ensembles,
+Monte Carlo and sensitivities use it, so that one failing member under vmap is flagged
+and the batch goes on.
 """
 
 from __future__ import annotations
@@ -22,7 +25,58 @@ from ..systems._base import AbstractSystem
 from ._adjoint import DiscreteAdjoint, discrete_solve
 from ._interp_adjoint import InterpolatedAdjoint, interpolated_solve
 
-__all__ = ["Trajectory", "simulate"]
+__all__ = ["SimulationError", "Trajectory", "simulate"]
+
+
+class SimulationError(RuntimeError):
+    """A simulation that did not reach its end time (nor the ground): raised by
+    [`simulate`][] unless `throw=False`. The message names the reason, the time
+    reached and what to try. Attributes: `reason` (the diffrax result name, e.g.
+    `"max_steps_reached"`), `t_end` (s), `num_steps`."""
+
+    def __init__(self, message: str, reason: str, t_end: float, num_steps: int):
+        super().__init__(message)
+        self.reason = reason
+        self.t_end = t_end
+        self.num_steps = num_steps
+
+
+# What to try, per diffrax result (the reason's own text comes from diffrax).
+_HINTS = {
+    "max_steps_reached": "raise max_steps or loosen rtol/atol; a stiff thread may need "
+    "an implicit solver (kj.imex_solver(), kj.RosenbrockW())",
+    "nonfinite": "the state or its derivative became NaN or inf: check the initial "
+    "state and the parameters",
+    "dt_min_reached": "the step size fell to its minimum: check the initial state and "
+    "the parameters",
+    "nonlinear_max_steps_reached": "the implicit solver's Newton iteration (or the "
+    "ground-impact root find) did not converge: lower the step (rtol/atol) or use an "
+    "explicit solver",
+    "nonlinear_divergence": "the implicit solver's Newton iteration (or the "
+    "ground-impact root find) diverged: lower the step (rtol/atol) or use an explicit "
+    "solver",
+}
+
+
+def _reason_name(index: int) -> str:
+    for name in diffrax.RESULTS._name_to_item:
+        if diffrax.RESULTS._name_to_item[name]._value == index:
+            return name
+    return f"result {index}"
+
+
+def _failure_message(index: int, t_end=None, t1=None, num_steps=None) -> str:
+    name = _reason_name(index)
+    text = diffrax.RESULTS._index_to_message[index].split("\n")[0].split(". ")[0]
+    text = text.rstrip(".")
+    where = "" if t_end is None else f" at t = {t_end:.6g} s (t1 = {t1:.6g} s)"
+    steps = "" if num_steps is None else f" after {num_steps} steps"
+    hint = _HINTS.get(name)
+    return (
+        f"simulate failed{where}{steps}: {name}: {text}"
+        + ("" if hint is None else f"; {hint}")
+        + ". Pass throw=False to get the partial trajectory with success=False."
+    )
 
 
 class Trajectory(eqx.Module):
@@ -34,7 +88,8 @@ class Trajectory(eqx.Module):
     - `t_end`, `y_end`: time and state where integration stopped (the impact time and
       state if the ground was reached; differentiable in the parameters).
     - `impacted`: whether the run ended at ground impact.
-    - `success`: whether the solver finished without error (NaN, max_steps, ...).
+    - `success`: whether the solver finished without error (NaN, max_steps, ...);
+      only ever False with `simulate(..., throw=False)` (else the failure raises).
     - `result`: the diffrax result code (`diffrax.RESULTS`).
     - `num_steps`: accepted + rejected steps taken.
     """
@@ -96,6 +151,7 @@ def simulate(
     | InterpolatedAdjoint = "recursive",
     stop_at_ground: bool = True,
     jump_ts: Float[Array, " jumps"] | None = None,
+    throw: bool = True,
 ) -> Trajectory:
     """Integrate a system from `y0` at `t0` to `t1`.
 
@@ -127,9 +183,16 @@ def simulate(
       one core; same limits as `"discrete"`).
     - `stop_at_ground`: end the run when `system.termination_height` crosses zero.
     - `jump_ts`: times of known discontinuities (control steps) for the controller.
+    - `throw`: raise when the solve fails (default, as diffrax). Called eagerly, the
+      error is a [`SimulationError`][] naming the reason, the time reached and what to
+      try; under `jax.jit`, `jax.grad` or `jax.vmap` it is equinox's runtime error
+      with the reason (under vmap: raised if any member fails). `throw=False`
+      returns the partial trajectory with `success=False` and the reason in `result`
+      (what ensembles, Monte Carlo and sensitivities use, flagging failed members).
 
-    **Returns:** a [`Trajectory`][]; failures are reported in `success`/`result`,
-    never raised (safe under `jax.vmap`).
+    **Returns:** a [`Trajectory`][]. Failures (`max_steps_reached`, `nonfinite`,
+    `dt_min_reached`, a failed implicit or event solve) raise unless `throw=False`;
+    reaching the ground is a success (`impacted`).
     """
     y0 = jnp.asarray(y0)
     if ts is None:
@@ -143,7 +206,7 @@ def simulate(
         _tolerance(v, name, y0.dtype) for v, name in ((rtol, "rtol"), (atol, "atol"))
     )
     jump_ts = None if jump_ts is None else jnp.asarray(jump_ts, dtype=y0.dtype)
-    return _simulate_jit(
+    traj = _simulate_jit(
         system,
         y0,
         t0,
@@ -159,6 +222,34 @@ def simulate(
         stop_at_ground,
         jump_ts,
     )
+    return _check(traj, t1) if throw else traj
+
+
+def flagging(kwargs: dict, caller: str) -> dict:
+    """`simulate` options of a batch (`kwargs`) with `throw=False`: a batch flags
+    its failed members in `success` and goes on, so `throw` is not an option there."""
+    if "throw" in kwargs:
+        raise ValueError(
+            f"{caller} does not take throw: it flags failed members in `success` "
+            f"(read it) and goes on with the others"
+        )
+    return {**kwargs, "throw": False}
+
+
+def _check(traj: Trajectory, t1) -> Trajectory:
+    """Raise if `traj` failed: a `SimulationError` when the values are concrete, an
+    equinox runtime error (per-reason message) when traced (jit, grad, vmap)."""
+    index = traj.result._value
+    if isinstance(index, jax.core.Tracer) or isinstance(traj.success, jax.core.Tracer):
+        messages = tuple(_failure_message(i) for i in range(len(diffrax.RESULTS)))
+        return eqx.branched_error_if(traj, jnp.invert(traj.success), index, messages)
+    if not bool(traj.success):
+        i = int(index)
+        t_end, n = float(traj.t_end), int(traj.num_steps)
+        raise SimulationError(
+            _failure_message(i, t_end, float(t1), n), _reason_name(i), t_end, n
+        )
+    return traj
 
 
 def _tolerance(value, name, dtype):

@@ -36,7 +36,7 @@ def run_case(system, case, doc, args):
     jumps = None if case.controls is None else case.controls.jump_times()
     tr = simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
                   rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
-                  jump_ts=jumps)  # fmt: skip
+                  jump_ts=jumps, throw=False)  # fmt: skip
     if not bool(tr.success):
         raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
     return tr, tr.outputs(system, case.controls), np.asarray(tr.valid), out_dir, files

@@ -49,7 +49,8 @@ def simulate_command(system, doc, args) -> int:
     check_not_input(files, [doc.path])
     ts = jnp.linspace(case.t0, t1, case.n_save)
     tr = run_simulation(system, case.y0, case.t0, t1, ts=ts, rtol=case.rtol,
-                        atol=case.atol, max_steps=case.max_steps)  # fmt: skip
+                        atol=case.atol, max_steps=case.max_steps,
+                        throw=False)  # fmt: skip
     if not bool(tr.success):
         raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
     out, ok = tr.outputs(system), np.asarray(tr.valid)

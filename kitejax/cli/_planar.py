@@ -212,7 +212,7 @@ def simulate(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
 
     y0 = system.initial_state(alpha0, beta0, rate0, speed_ratio * system.v0())
     ts = jnp.linspace(0.0, t1, pf.n_save)
-    traj = _simulate(system, y0, 0.0, t1, ts=ts, rtol=pf.rtol, atol=pf.atol)
+    traj = _simulate(system, y0, 0.0, t1, ts=ts, rtol=pf.rtol, atol=pf.atol, throw=False)
     if not bool(traj.success):
         print(f"kitejax simulate: solver failed ({traj.result})")
         return 1

@@ -508,7 +508,7 @@ def descent_figure(result, record: FitRecord, info: dict):
     t0, t1 = info["t0"], info["t1"]
     ts = jnp.linspace(t0, t1, 1200)
     tr = simulate(system, jnp.asarray(result.y0s[0]), t0, t1, ts=ts,
-                  stop_at_ground=False)  # fmt: skip
+                  stop_at_ground=False, throw=False)  # fmt: skip
     out = tr.outputs(system)
     t = np.asarray(ts)
     fig, ax = plt.subplots(3, 1, figsize=(9, 9), sharex=True)

@@ -103,6 +103,7 @@ def _simulate_record(root: _Root, k: int, data: _RecordData, cfg: _SimConfig):
             adjoint=cfg.adjoint,
             jump_ts=data.jump_ts,
             stop_at_ground=cfg.stop_at_ground,
+            throw=False,
         )
         return sol.ys, sol.y_end, sol.success
 

@@ -422,6 +422,7 @@ def _segment_starts(system, r: FitRecord, k: int, d: _RecordData, y0, cfg):
         rtol=cfg.rtol,
         atol=cfg.atol,
         max_steps=cfg.max_steps,
+        throw=False,
     )
     ys = np.asarray(sol.ys)
     if not np.all(np.isfinite(ys)):

@@ -189,6 +189,7 @@ def _predict(
         adjoint="recursive",
         stop_at_ground=False,
         jump_ts=jump_ts,
+        throw=False,
     )
     out = []
     for m, i, tm in zip(meas, idx, tms, strict=True):

@@ -472,6 +472,7 @@ def _simulate_jit(system, y0, t0, t1, ts, controls, jump_ts, *, rtol, atol, max_
         atol=atol,
         jump_ts=jump_ts,
         max_steps=max_steps,
+        throw=False,
     )
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import quad
-from scipy.optimize import fsolve
+from scipy.optimize import brentq
 
 import kitejax as kj
 
@@ -61,8 +61,9 @@ def _oscillation_frequencies(A, tol=1e-6):
 # ----------------------------------------------------------------- elastic catenary
 def _elastic_catenary(L0, EA, w, span):
     """Irvine's elastic catenary between two points at equal height: (x, z_up)(s) with
-    s the unstretched arc length, solved for the horizontal force H and the vertical
-    reaction V."""
+    s the unstretched arc length, for the horizontal force H and the vertical reaction
+    V. By symmetry V carries half the weight, V = w L0 / 2; H solves x(L0) = span
+    (a bracketed root, to rounding)."""
 
     def xz(s, H, V):
         x = H * s / EA + H / w * (np.arcsinh((w * s - V) / H) - np.arcsinh(-V / H))
@@ -71,12 +72,11 @@ def _elastic_catenary(L0, EA, w, span):
         ) / w
         return x, z
 
-    def F(p):
-        x, z = xz(L0, np.exp(p[0]), p[1])
-        return [x - span, z]
-
-    lH, V = fsolve(F, [np.log(w * L0), w * L0 / 2], xtol=1e-14)
-    return lambda s: xz(s, np.exp(lH), V)
+    V = w * L0 / 2
+    H = brentq(lambda H: xz(L0, H, V)[0] - span, 1e-6 * w * L0, 1e6 * w * L0,
+               xtol=1e-300, rtol=4 * np.finfo(float).eps)  # fmt: skip
+    assert abs(xz(L0, H, V)[1]) < 1e-12  # the far end at the anchors' height
+    return lambda s: xz(s, H, V)
 
 
 @pytest.mark.slow
@@ -223,45 +223,74 @@ def test_pendulum_of_heavy_end_mass_on_light_stiff_thread():
 
 
 # --------------------------------------------------- limits and invariants
-def _swing(tether, t1=1.5, n=31):
-    M, L = 5.0, 4.0
+SWING_M, SWING_L, SWING_ANGLE, SWING_V = 5.0, 4.0, 0.5, 1.0
+# The rigid link's tension at the start: weight along the link plus centripetal force.
+SWING_T0 = SWING_M * (G * np.cos(SWING_ANGLE) + SWING_V**2 / SWING_L)
+
+
+def _swing(tether, stretch=0.0, t1=1.5, n=31):
+    """A 5 kg point mass on a 4 m tether from a fixed point, started 0.5 rad off the
+    vertical with 1 m/s sideways (a spherical pendulum), at the distance
+    `L (1 + stretch)` from the anchor."""
+    M, L = SWING_M, SWING_L
+    r = L * (1.0 + stretch)
     system = kj.TetheredBodies(
         [_point_body(M, "m.")],
         [kj.Link(tether, kj.GroundPoint([0, 0, -100.0]), kj.BodyPoint(0))],
     )
     b = kj.canopy_initial_state(
-        [L * np.sin(0.5), 0.0, -100 + L * np.cos(0.5)],
+        [r * np.sin(SWING_ANGLE), 0.0, -100 + r * np.cos(SWING_ANGLE)],
         seed_angles=[0.0, 0.0, 0.0],
-        velocity_ned=[0.0, 1.0, 0.0],
+        velocity_ned=[0.0, SWING_V, 0.0],
     )
     y0 = system.assemble_state([b])
     ts = jnp.linspace(0.0, t1, n)
     sol = kj.simulate(system, y0, 0.0, t1, ts=ts, rtol=1e-8, atol=1e-8, max_steps=50000)
-    assert bool(sol.success)
     return sol.outputs(system)
+
+
+def _errors(out, rigid):
+    """(max position error (m), max tension error / T0) against the rigid link."""
+    dp = jnp.max(jnp.abs(out["m.position_ned"] - rigid["m.position_ned"]))
+    dT = jnp.max(jnp.abs(out["tether.tension_b"] - rigid["tether.tension_b"]))
+    return float(dp), float(dT) / SWING_T0
 
 
 @pytest.mark.slow
 def test_thread_and_elastic_link_tend_to_rigid_link():
+    """As EA grows, the elastic link and the thread (its mass shrinking with 1/EA)
+    follow the rigid link: positions and tensions to O(1/EA).
+
+    The flexible tethers start at the static stretch of the rigid link's initial
+    tension T0. Started unstretched, they would start with zero tension and ring in
+    their axial mode (damping ratio c_d / (2 sqrt(EA L M)) = 0.002-0.006 here, the
+    same for every EA), the tension swinging between about 0 and 2 T0 at any
+    stiffness: the positions still converge (that stretch is T0 L / EA), the tension
+    does not, not even its mean over the 20 Hz samples (the mode aliases)."""
     rigid = _swing(kj.RigidLink(4.0))
-    err = []
-    for EA in (1e4, 1e5, 1e6):  # one compilation: the parameters are leaves
-        out = _swing(kj.ElasticLink(4.0, EA, 0.02 * np.sqrt(EA)))
-        err.append(
-            float(jnp.max(jnp.abs(out["m.position_ned"] - rigid["m.position_ned"])))
+    np.testing.assert_allclose(rigid["tether.tension_b"][0], SWING_T0, rtol=1e-9)
+    EAs = (1e4, 1e5, 1e6)  # one compilation per kind: the parameters are leaves
+    # unstretched start: positions converge (the tension would not, see above)
+    dp = [
+        _errors(_swing(kj.ElasticLink(4.0, EA, 0.02 * np.sqrt(EA))), rigid)[0]
+        for EA in EAs
+    ]
+    assert dp[2] < dp[1] < dp[0] and dp[2] < 2e-3
+    links = [kj.ElasticLink(4.0, EA, 0.02 * np.sqrt(EA)) for EA in EAs]
+    threads = [
+        kj.LumpedThread(4.0, EA, 1e3 / EA, n_segments=3, c_d=0.05 * np.sqrt(EA))
+        for EA in EAs
+    ]
+    for tethers, last in ((links, (5e-4, 2e-4)), (threads, (5e-4, 2e-3))):
+        err = np.array(
+            [
+                _errors(_swing(t, SWING_T0 / EA), rigid)
+                for t, EA in zip(tethers, EAs, strict=True)
+            ]
         )
-    assert err[2] < err[1] < err[0] and err[2] < 2e-3
-    err, T_err = [], []
-    for EA, m_T0 in ((1e4, 1e-1), (1e5, 1e-2)):
-        out = _swing(kj.LumpedThread(4.0, EA, m_T0, n_segments=3, c_d=0.05 * np.sqrt(EA)))
-        err.append(
-            float(jnp.max(jnp.abs(out["m.position_ned"] - rigid["m.position_ned"])))
-        )
-        # they start unstretched (zero tension): compare the mean tension of the run
-        dT = jnp.mean(out["tether.tension_b"]) / jnp.mean(rigid["tether.tension_b"]) - 1
-        T_err.append(abs(float(dT)))
-    assert err[1] < err[0] / 2 and err[1] < 2e-2
-    assert T_err[1] < T_err[0] and T_err[1] < 2e-2
+        # first order in 1/EA: ten times stiffer, about ten times closer
+        assert np.all(err[1:] < err[:-1] / 5), err
+        assert err[2, 0] < last[0] and err[2, 1] < last[1], err
 
 
 def _thrown(tether):
@@ -428,3 +457,93 @@ def test_bad_tether_input_is_rejected():
         kj.Link(
             kj.RigidLink(1.0), kj.GroundPoint([0, 0, 0.0]), kj.GroundPoint([1, 0, 0.0])
         )
+
+
+# ------------------------------- closed forms and energy (no other tether as the judge)
+def _hanging_body(tether, M):
+    return kj.TetheredBodies(
+        [_point_body(M, "m.")],
+        [kj.Link(tether, kj.GroundPoint([0, 0, -100.0]), kj.BodyPoint(0))],
+    )
+
+
+def test_hanging_thread_statics_carry_the_weight_of_thread_and_end_mass():
+    """A thread of N segments hanging from an anchor with a body at its lower end, in
+    its static state built here from the closed form (segment j carries the body, the
+    lower end's half-mass and the N - j interior nodes below it). Every acceleration
+    vanishes, the lower tension is g (M + m_T0 l0 / 2) and the upper one plus the
+    anchor's own half-mass is the weight of thread and body, g (M + m_T0 L0)."""
+    M, L0, m_T0, EA, N = 2.0, 3.0, 0.4, 1e4, 5  # a heavy thread: 1.2 kg on 2 kg
+    th = kj.LumpedThread(L0, EA, m_T0, n_segments=N, tension_width=1e-9)
+    system = _hanging_body(th, M)
+    l0 = L0 / N
+    T = G * (M + m_T0 * l0 / 2 + m_T0 * l0 * np.arange(N - 1, -1, -1))  # top first
+    z = -100.0 + np.cumsum(l0 * (1 + T / EA))  # nodes 1..N (N: the body)
+    body = _hanging_state(z[-1])
+    nodes = np.stack([0 * z[:-1], 0 * z[:-1], z[:-1]], 1).reshape(-1)
+    y = jnp.concatenate([jnp.asarray(body), jnp.asarray(nodes), jnp.zeros(3 * (N - 1))])
+    assert y.size == system.assemble_state([body]).size
+    rate = np.asarray(system.vector_field(0.0, y, None))
+    assert np.max(np.abs(rate)) < 1e-9, rate
+    out = system.outputs(0.0, y, None)
+    np.testing.assert_allclose(
+        out["tether.tension_b"], G * (M + m_T0 * l0 / 2), rtol=1e-10
+    )
+    np.testing.assert_allclose(
+        out["tether.tension_a"] + G * m_T0 * l0 / 2, G * (M + m_T0 * L0), rtol=1e-10
+    )
+
+
+def test_mass_on_elastic_link_oscillates_at_the_axial_and_pendulum_frequencies():
+    """A mass M hanging on an elastic link (no damping) at its static stretch: the
+    linearised motion has the axial frequency sqrt(EA / (L0 M)) and the pendulum's
+    sqrt(g / d) (twice), d = L0 (1 + M g / EA) the stretched length."""
+    M, L0, EA = 5.0, 4.0, 2e3
+    system = _hanging_body(kj.ElasticLink(L0, EA, 0.0, tension_width=1e-9), M)
+    d = L0 * (1 + M * G / EA)
+    y = system.assemble_state([_hanging_state(-100.0 + d)])
+    f = lambda y: system.vector_field(0.0, y, None)  # noqa: E731
+    assert np.max(np.abs(np.asarray(f(y)))) < 1e-9  # the static state
+    om = _oscillation_frequencies(jax.jacfwd(f)(y), tol=1e-7)
+    np.testing.assert_allclose(om, np.sort([np.sqrt(G / d), np.sqrt(EA / (L0 * M))]),
+                               rtol=1e-7)  # fmt: skip
+
+
+def _energy_run(c_d):
+    """A 5 kg mass swinging and bouncing on a 4 m elastic link (EA = 2 kN, axial
+    period 0.63 s) for 3 s: (mechanical energy (J), strain rate (1/s)) at 3001 times."""
+    M, L0, EA = 5.0, 4.0, 2e3
+    system = _hanging_body(kj.ElasticLink(L0, EA, c_d, tension_width=1e-6), M)
+    r = L0 * (1 + M * G / EA + 0.01)  # 4 cm past the static stretch: taut throughout
+    b = kj.canopy_initial_state(
+        [r * np.sin(0.4), 0.0, -100 + r * np.cos(0.4)],
+        seed_angles=[0.0, 0.0, 0.0],
+        velocity_ned=[0.0, 1.5, 0.3],
+    )
+    ts = jnp.linspace(0.0, 3.0, 3001)
+    tr = kj.simulate(system, system.assemble_state([b]), 0.0, 3.0, ts=ts,
+                     rtol=1e-11, atol=1e-11)  # fmt: skip
+    out = tr.outputs(system)
+    rel = np.asarray(out["m.position_ned"]) - np.array([0.0, 0.0, -100.0])
+    v = np.asarray(out["m.velocity_ned"])
+    dist = np.linalg.norm(rel, axis=1)
+    eps = dist / L0 - 1
+    assert np.min(np.asarray(out["tether.tension_b"])) > 1.0  # never slack
+    E = 0.5 * M * np.sum(v**2, 1) + M * G * (-rel[:, 2]) + 0.5 * EA * L0 * eps**2
+    eps_dot = np.sum(rel * v, 1) / dist / L0
+    return np.asarray(ts), E, eps_dot
+
+
+@pytest.mark.parametrize("c_d", [0.0, 40.0])  # damping ratio 0 and 0.1
+def test_elastic_link_energy_balance(c_d):
+    """Mechanical energy (kinetic, gravity, elastic 0.5 EA L0 eps^2) is conserved
+    without damping and is lost at the Kelvin-Voigt rate c_d L0 eps'^2 with it."""
+    from scipy.integrate import cumulative_trapezoid
+
+    t, E, eps_dot = _energy_run(c_d)
+    lost = cumulative_trapezoid(c_d * 4.0 * eps_dot**2, t, initial=0.0)
+    if c_d == 0.0:
+        np.testing.assert_allclose(E, E[0], rtol=0, atol=1e-7 * abs(E[0]))
+    else:
+        assert lost[-1] > 0.5  # a real loss (J)
+        np.testing.assert_allclose(E[0] - E, lost, rtol=0, atol=1e-3 * lost[-1])
