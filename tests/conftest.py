@@ -14,6 +14,16 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects
+def pytest_collection_modifyitems(config, items):
+    """A `manual` test is also `slow`: the default run (`-m 'not slow'`) leaves it
+    out, CI (`-m 'not manual'`) too, and `-m manual` runs it
+    (docs/development/testing.md)."""
+    for item in items:
+        if item.get_closest_marker("manual") is not None:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture
 def shared_data():
     """Path of ../shared/data (real flight logs); skips the test when it is absent."""
