@@ -146,7 +146,11 @@ def simulate_ensemble(
     a failed member is flagged and the others go on; `throw` is not an option here).
     """
     vmap_kwargs = flagging(simulate_kwargs, "simulate_ensemble")
-    y0s = jnp.asarray(y0s, dtype=float)
+    # The barrier keeps XLA from fusing the computation of start states made under a
+    # caller's jit into their batching: broadcast to a batch of one member, a rotated
+    # start attitude came out wrong (jax 0.10.2, CPU; tests/analysis/
+    # test_start_state_jit.py).
+    y0s = jax.lax.optimization_barrier(jnp.asarray(y0s, dtype=float))
     n = _batch_size(systems_batched, y0s)
     if y0s.ndim == 1:
         y0s = jnp.broadcast_to(y0s, (n, y0s.shape[0]))
