@@ -21,7 +21,7 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.slow
+@pytest.mark.manual  # 30 fits: over 4.8 min CPU, unfinished after 30 min wall at load 12
 @pytest.mark.filterwarnings("ignore:record 0. the initial velocity")
 def test_standard_errors_match_the_scatter_over_30_noise_realisations(
     tmp_path, monkeypatch
