@@ -855,10 +855,11 @@ def test_bad_inputs():
     with pytest.raises(Exception, match="not symmetric positive definite"):
         jax.block_until_ready(f(jnp.asarray(up)))
     # Non-SPD parameters set later under with_parameters: NaN rates -> the simulation
-    # raises, or with throw=False reports success False.
+    # raises (sim_main is jitted: equinox's runtime error, with the reason), or with
+    # throw=False reports success False.
     s_bad = SYS.with_parameters(["lambda_22"], jnp.array([-200.0]))
-    with pytest.raises(kj.SimulationError, match="simulate failed at t = "):
-        sim_main(s_bad, Y_GLIDE, CTRL0, jnp.linspace(0.0, 1.0, 41))
+    with pytest.raises(Exception, match="simulate failed: max_steps_reached"):
+        jax.block_until_ready(sim_main(s_bad, Y_GLIDE, CTRL0, jnp.linspace(0.0, 1.0, 41)))
     tr = kj.simulate(s_bad, Y_GLIDE, 0.0, 1.0, controls=CTRL0, throw=False)
     assert not bool(tr.success)
 
