@@ -175,9 +175,9 @@ def test_cli_fit_profile_writes_intervals_into_fit_json(tmp_path, capsys):
     """`kitejax fit --profile C_T` on the bundled planar record: the one-sigma profile
     interval of the drag coefficient is in fit.json, close to +-1 linearised standard
     error (a short record on which the cost is nearly quadratic in C_T) and printed."""
-    from .test_report_cli import PLANAR, _planar_case
-
     from kitejax.cli._main import main
+
+    from .test_report_cli import PLANAR, _planar_case
 
     sysfile = _planar_case(
         tmp_path,

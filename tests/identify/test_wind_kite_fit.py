@@ -73,7 +73,7 @@ def _three_se_failures(s) -> list:
     return [r for r in s["parameters"] if not r["within_3se"]]
 
 
-@pytest.mark.manual  # fit 511 s CPU + profile 326 s CPU (4 refits), 37 min wall, load 6-15
+@pytest.mark.manual  # fit 511 s + profile 326 s CPU (4 refits), 37 min wall, load 6-15
 def test_wind_kite_record_recovers_apparent_masses_and_weights(tmp_path):
     """The bundled record (seed 1). Measured: converged in 25 iterations; 17 of the 18
     within 2 standard errors of the truth; lambda_16 at z = +3.27 (66.98 +- 2.72 against
