@@ -87,6 +87,7 @@ nav:
       - Ground-tethered kite: guides/ground-kite.md
       - Point-mass descent: guides/descent.md
       - Descent checks and honest spreads: guides/descent-checks.md
+      - Simulating: guides/simulate.md
       - Fast ensembles and gradients: guides/ensembles.md
   - Flight logs:
       - Logs and channel maps: logs/index.md
@@ -120,6 +121,7 @@ nav:
   - Benchmarks: benchmarks.md
   - References: references.md
   - Development:
+      - Tests and their groups: development/testing.md
       - Mutation testing: development/mutation.md
   - API reference:
       - Top level: api/core.md
