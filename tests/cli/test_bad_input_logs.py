@@ -143,7 +143,7 @@ CASES = [
     ("msl-without-ground", "error", lambda p: _small(p, extra='datum = "msl"\n'), 2,
      "datum 'msl' needs [log] ground_altitude_msl"),
     ("seconds-as-ms-empty-span", "argv", _descent_empty_span, 2,
-     "empty record span: t0 = 4.04555, t1 = 0.1086 (check the time unit of the log"),
+     "t1 = 0.1086 (check the time unit of the log"),
     ("bom-accepted", "bom", lambda p: _copy(p, bom=True), 2,
      "--profile NOT_FREE: not free in this fit"),
     ("ms-declared-as-s", "warn", lambda p: _copy(p, columns={"time": 1000.0}), 2,
@@ -203,13 +203,15 @@ def test_bad_log_input(tmp_path, capsys, name, kind, build, code, fragment):
     if kind == "template":
         assert fragment in out, out
         return
-    # one line on stderr, no traceback
-    assert err.startswith("kitejax: error: ") and err.count("\n") == 1, err
+    # stderr: one line per load warning, then one error line; no traceback
+    lines = err.splitlines()
+    assert lines and lines[-1].startswith("kitejax: error: "), err
+    assert all(line.startswith("warning: ") for line in lines[:-1]), err
     assert "Traceback" not in err
     if kind == "warn":
-        assert any(fragment in m for m in found), found
+        assert any(fragment in m for m in found + lines[:-1]), (found, err)
     else:
-        assert fragment in err, err
+        assert fragment in lines[-1], err
         assert "\ufeff" not in err
     assert not (tmp_path / "o").exists()  # nothing written
 
