@@ -305,7 +305,8 @@ def test_feet_as_metres_in_the_virtual_log():
     unit; a fit that matches it with drag areas near 1/3.28^2 of the stated ones is a
     misfit."""
     system = _log_phase_system()
-    log = _drop_log(scale=1.0 / FT, state_at=45.5)
+    with pytest.warns(kj.LogWarning, match="times the integral of velocity"):
+        log = _drop_log(scale=1.0 / FT, state_at=45.5)  # the log's own check
     _, _, info = kj.descent_record(system, log)
     plaus = info["plausibility"]
     for name in ("drogue", "main"):
@@ -364,7 +365,9 @@ def test_free_fall_is_the_judge_of_the_altitude_unit():
     _, _, info = kj.descent_record(_apogee_system(), _apogee_log())
     assert info["plausibility"]["free_fall"] is None
     assert info["plausibility"]["warnings"] == []
-    _, _, info = kj.descent_record(_apogee_system(300.0 / FT), _apogee_log(scale=1 / FT))
+    with pytest.warns(kj.LogWarning, match="unit 'ft'"):  # the log's own check
+        log = _apogee_log(scale=1 / FT)
+    _, _, info = kj.descent_record(_apogee_system(300.0 / FT), log)
     ff = info["plausibility"]["free_fall"]
     assert ff is not None and ff["drop"] > ff["free_fall"]
     assert ff["t_apogee"] == pytest.approx(10.0, abs=0.05)
@@ -392,7 +395,8 @@ def test_landing_far_past_the_logs_end_is_a_misfit():
     m = descent_checks(fake, info, _landing(t_log + 230.0))["misfit"]
     assert len(m) == 1 and "230 s after the log's end of descent" in m[0]
     assert "its first sample below 5 m" in m[0]
-    log = _apogee_log(offset=1394.0)
+    with pytest.warns(kj.LogWarning, match="above MSL"):  # the log's own check
+        log = _apogee_log(offset=1394.0)
     system, rec, info = kj.descent_record(_apogee_system(1694.0), log)
     assert info["plausibility"]["landing"]["how"] == "its 'landed' state"
     assert any("ends steady at 1394 m above ground" in w
