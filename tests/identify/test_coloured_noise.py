@@ -83,8 +83,12 @@ def test_fit_equals_direct_gls_and_its_covariance(gaps):
     cov = np.linalg.inv(D.T @ Ci_D)
     # the model is x0 + v0 t + c0 t^2/2 + c1 t^3/6 exactly: GLS in closed form
     p = cov @ (Ci_D.T @ x[m])
-    # Measured: 3e-10 relative (1.5e-8 with gaps) and 3e-13 for the covariance.
-    np.testing.assert_allclose(res.values, p, rtol=1e-6 if gaps else 1e-8, atol=0)
+    # The solver stops at its convergence tolerance, not at the exact optimum: where it
+    # stops depends on the CPU's rounding (measured 3e-10 to 6e-8 relative, 1.5e-8 with
+    # gaps). What matters is that it is the GLS optimum to a tiny fraction of a
+    # standard error, and that the covariance is the GLS one.
+    np.testing.assert_array_less(np.abs(res.values - p), 1e-4 * np.sqrt(np.diag(cov)))
+    np.testing.assert_allclose(res.values, p, rtol=1e-6, atol=0)
     np.testing.assert_allclose(res.uncertainty.covariance, cov, rtol=1e-11)
     # The whitened residuals are white: the Morelli-Klein correction moves the bound
     # by its sampling scatter only (measured 0.83 - 1.01); a fit that ignores the
