@@ -166,6 +166,7 @@ def _fit(capsys, tmp_path, log, system, *extra):
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("always::kitejax.LogWarning")  # the log's checks warn too
 def test_feet_declared_as_metres_is_a_misfit(shared_data, tmp_path, capsys):
     log = _telemega(shared_data, tmp_path, scale=1 / 0.3048)
     code, out, err = _fit(capsys, tmp_path, log, _height_only(tmp_path), "--map",
@@ -175,6 +176,7 @@ def test_feet_declared_as_metres_is_a_misfit(shared_data, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("always::kitejax.LogWarning")  # the log's checks warn too
 def test_sea_level_heights_land_long_after_the_log(shared_data, tmp_path, capsys):
     log = _telemega(shared_data, tmp_path, offset=1394.0)
     code, out, err = _fit(capsys, tmp_path, log, _height_only(tmp_path), "--map",
@@ -189,7 +191,10 @@ def test_sea_level_heights_land_long_after_the_log(shared_data, tmp_path, capsys
 @pytest.mark.filterwarnings("ignore:record 0. the initial position")
 def test_gap_across_the_main_is_a_warning(shared_data, tmp_path, capsys):
     log = _telemega(shared_data, tmp_path, cut=(150.0, 165.0))
-    code, out, err = _fit(capsys, tmp_path, log, PROM, "--map", PROM_MAP)
+    # the bundled Prometheus model does not explain its GPS track (exit 3 without
+    # --allow-misfit); the gap is what this case is about
+    code, out, err = _fit(capsys, tmp_path, log, PROM, "--map", PROM_MAP,
+                          "--allow-misfit")  # fmt: skip
     assert code == 0, (out, err)
     assert "phase 'main': its change lies in a data gap 149.91-165.01 s" in out
 
