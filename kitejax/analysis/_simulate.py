@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jax import lax
 from jaxtyping import Array, Bool, Float
 
 from ..systems._base import AbstractSystem
@@ -242,7 +243,12 @@ def _check(traj: Trajectory, t1) -> Trajectory:
     index = traj.result._value
     if isinstance(index, jax.core.Tracer) or isinstance(traj.success, jax.core.Tracer):
         messages = tuple(_failure_message(i) for i in range(len(diffrax.RESULTS)))
-        return eqx.branched_error_if(traj, jnp.invert(traj.success), index, messages)
+        # the flag and the reason carry no derivative: pass them through a float
+        # stop_gradient, so that a custom adjoint's (float0) tangents of them never
+        # reach the error check's batching primitive
+        failed = lax.stop_gradient(jnp.invert(traj.success).astype(float)) > 0.5
+        which = lax.stop_gradient(jnp.asarray(index).astype(float)).astype(int)
+        return eqx.branched_error_if(traj, failed, which, messages)
     if not bool(traj.success):
         i = int(index)
         t_end, n = float(traj.t_end), int(traj.num_steps)
