@@ -653,6 +653,8 @@ def _run_fit(system, records, specs, table, args, ties, quiet, out):
     shown = set(result.warnings)
     if result.uncertainty is not None:
         shown |= set(result.uncertainty.warnings)
+    if getattr(result, "misfit", False):  # printed by the table and the exit line
+        shown.add(f"{result.status}, but {result.adequacy.summary}")
     _reissue(caught, shown)
     return result
 

@@ -182,8 +182,8 @@ def test_cli_exit_code_3_on_a_misfit_and_0_with_allow_misfit(tmp_path, capsys):
     folder = _planar_folder(tmp_path, "dCN_dalpha = -0.676 -> dCN_dalpha = 0.0")
     args = ["fit", str(folder), "--system", str(folder / "system.toml"), "--quiet",
             "--no-plot"]  # fmt: skip
-    with pytest.warns(FitWarning, match="does not explain"):
-        code = main([*args, "--out", str(tmp_path / "o1")])
+    # the CLI prints each warning once (`warning: ...`) instead of re-raising it
+    code = main([*args, "--out", str(tmp_path / "o1")])
     cap = capsys.readouterr()
     assert code == 3, cap.err
     lines = [ln for ln in cap.err.splitlines() if "does not explain" in ln]
@@ -193,8 +193,7 @@ def test_cli_exit_code_3_on_a_misfit_and_0_with_allow_misfit(tmp_path, capsys):
     assert "misfit: converged, but" in cap.out and "NOT EXPLAINED" in cap.out
     d = json.loads((tmp_path / "o1" / "fit.json").read_text())
     assert d["status"] == "converged" and d["verdict"] == "misfit" and d["misfit"]
-    with pytest.warns(FitWarning, match="does not explain"):
-        code = main([*args, "--out", str(tmp_path / "o2"), "--allow-misfit"])
+    code = main([*args, "--out", str(tmp_path / "o2"), "--allow-misfit"])
     cap = capsys.readouterr()
     assert code == 0, cap.err
     assert "accepted (--allow-misfit)" in cap.err

@@ -74,9 +74,9 @@ def unit(t):
     return q / np.linalg.norm(q)
 
 
-def same_rotation(q1, q2):
+def same_rotation(q1, q2, tol=1e-10):
     q1, q2 = np.asarray(q1), np.asarray(q2)
-    return min(np.linalg.norm(q1 - q2), np.linalg.norm(q1 + q2)) < 1e-10
+    return min(np.linalg.norm(q1 - q2), np.linalg.norm(q1 + q2)) < tol
 
 
 @given(vec3, vec3)
@@ -175,7 +175,11 @@ def test_euler321_matches_scipy_and_round_trips(yaw, pitch, roll):
 @SETTINGS
 def test_quat_to_euler_to_quat(t):
     q = unit(t)
-    assert same_rotation(j_qfe(*j_efq(q)), q)
+    angles = j_efq(q)
+    # near gimbal lock the angles are ill-conditioned: rounding in them grows as
+    # eps / cos(pitch) (exact lock: test_euler_gimbal_lock_reconstructs_rotation)
+    tol = max(1e-10, 1e-14 / max(abs(float(np.cos(angles[1]))), 1e-300))
+    assert same_rotation(j_qfe(*angles), q, tol)
 
 
 @pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
