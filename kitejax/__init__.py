@@ -134,7 +134,7 @@ from .physics._payload import (
 )
 from .systems._canopy import (
     CanopyPayload,
-    PreparedCanopyPayload,  # issue 11: CanopyPayload.prepare()
+    PreparedCanopyPayload,  # CanopyPayload.prepare()
     canopy_initial_state,
 )
 
@@ -231,7 +231,7 @@ from .logs._sanity import LogWarning, check_log
 # isort: split
 from .config._scenario import scenario_from_doc
 
-# --- Monte Carlo and sensitivities (issue 11) ---
+# --- Monte Carlo and sensitivities ---
 # isort: split
 from .analysis._montecarlo import (
     MonteCarloResult,
@@ -273,7 +273,7 @@ from .config._montecarlo import (
 )
 from .config._sensitivity import SensitivityConfig, load_sensitivity
 
-# --- tethers and tethered multi-body systems (issue 9) ---
+# --- tethers and tethered multi-body systems ---
 # isort: split
 from .config._tethered_io import TetheredCase
 from .config._tethered_io import load_case as load_tethered_case
@@ -304,7 +304,7 @@ from .systems._multibody import (
     explicit_steps_needed,
 )
 
-# --- point-mass descent under recovery phases (issue 13) ---
+# --- point-mass descent under recovery phases ---
 # isort: split
 from .config._descent_io import DescentCase
 from .config._descent_io import load_case as load_descent_case
@@ -329,30 +329,30 @@ from .physics._descent import (
 )
 from .systems._descent import DescentPhase, PointMassDescent
 
-# -- issue 10 (calib helper): named weak parameter combinations --
+# -- named weak parameter combinations --
 # isort: split
 from .identify._uncertainty import weak_combinations
 
-# --- ground-tethered kite (issue 9, ground-kite) ---
+# --- ground-tethered kite ---
 # isort: split
 from .config._groundkite_io import load_case as load_ground_kite_case
 from .physics._kite_aero import KiteAero
 from .physics._tether import LoggedReel
 
-# --- wind-kite identification and ensembles (issue 9, kitefit) ---
+# --- wind-kite identification and ensembles ---
 # isort: split
 from .analysis._tethered_trim import tethered_initial_table, trim_tethered
 from .analysis._thread_static import ThreadEquilibrium, thread_equilibrium
 
-# --- IMEX integration of stiff tethers (imex helper) ---
+# --- IMEX integration of stiff tethers ---
 # isort: split
 from .analysis._imex import DenseChord, imex_solver
 
-# --- linearly implicit W-method for stiff tethers (kitefast helper) ---
+# --- linearly implicit W-method for stiff tethers ---
 # isort: split
 from .analysis._imex import RosenbrockW
 
-# --- continuous adjoint on the stored forward (issue 11, interp helper) ---
+# --- continuous adjoint on the stored forward ---
 # isort: split
 from .analysis._interp_adjoint import InterpolatedAdjoint
 

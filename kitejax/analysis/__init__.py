@@ -18,7 +18,7 @@ from ._linearise import modes as modes
 from ._linearise import state_layout as state_layout
 from ._linearise import trim as trim
 
-# --- Monte Carlo and sensitivities (issue 11) ---
+# --- Monte Carlo and sensitivities ---
 from ._montecarlo import MonteCarloResult as MonteCarloResult
 from ._montecarlo import footprint_ellipses as footprint_ellipses
 from ._montecarlo import run_montecarlo as run_montecarlo
@@ -50,21 +50,21 @@ from ._sobol import sobol as sobol
 from ._sobol import sobol_indices as sobol_indices
 from ._sobol import sobol_montecarlo as sobol_montecarlo
 
-# --- wind-kite identification and ensembles (issue 9, kitefit) ---
+# --- wind-kite identification and ensembles ---
 from ._tethered_trim import tethered_initial_table as tethered_initial_table
 from ._tethered_trim import trim_tethered as trim_tethered
 from ._thread_static import ThreadEquilibrium as ThreadEquilibrium
 from ._thread_static import thread_equilibrium as thread_equilibrium
 
-# --- IMEX integration of stiff tethers (imex helper) ---
+# --- IMEX integration of stiff tethers ---
 # isort: split
 from ._imex import DenseChord as DenseChord
 from ._imex import imex_solver as imex_solver
 
-# --- linearly implicit W-method for stiff tethers (kitefast helper) ---
+# --- linearly implicit W-method for stiff tethers ---
 # isort: split
 from ._imex import RosenbrockW as RosenbrockW
 
-# --- continuous adjoint on the stored forward (issue 11, interp helper) ---
+# --- continuous adjoint on the stored forward ---
 # isort: split
 from ._interp_adjoint import InterpolatedAdjoint as InterpolatedAdjoint

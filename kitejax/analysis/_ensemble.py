@@ -15,7 +15,7 @@ for one flight; batching is vmap's job). Each member reports its own `success`,
   batch (per-member steps, saves and status), the batch split over the devices with
   `jax.shard_map` (each device runs its own loop). Several times faster on CPU;
   forward-mode differentiable only.
-- `method="lockstep_w"` (issue 11, kitelock): the same lock-step design with the
+- `method="lockstep_w"`: the same lock-step design with the
   linearly implicit W-method ROS34PW2 of `_lockstep_w.py` for stiff systems (tethered
   bodies with threads): the matrix is the Jacobian of `vector_field_implicit` where
   the system has an IMEX split (else of `vector_field`), re-formed for the whole

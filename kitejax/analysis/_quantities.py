@@ -49,7 +49,7 @@ PLANAR_QUANTITIES = (
     "normal_force_peak",
 )
 GENERIC_QUANTITIES = ("t_end",)
-# point-mass descent (issue 13): the canopy's landing quantities, the peak drag load
+# point-mass descent: the canopy's landing quantities, the peak drag load
 DESCENT_QUANTITIES = CANOPY_QUANTITIES[:6]
 
 

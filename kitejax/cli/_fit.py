@@ -19,7 +19,7 @@ Defaults that work:
   (GNSS position, or altitude; GNSS velocity; attitude if logged; gyro rates).
 - Controls are taken from a `control` channel of the log if there is one, else from the
   system file's scenario.
-- A `point-mass-descent` system (issue 13) builds its record with
+- A `point-mass-descent` system builds its record with
   `kitejax.identify.descent_record`: phase times from the log's phase column, the
   exclusion window after each phase change left out, the span from the end of the
   first window to the landing, the start from the log (or `[fit] y0`); it also writes
@@ -272,7 +272,7 @@ def _free_specs(system, table, free, system_path, free_initial=False):
     return specs
 
 
-# -- issue 10 (calib helper): --ties / --untie / --tie -> the `ties=` of kitejax.fit --
+# -- --ties / --untie / --tie -> the `ties=` of kitejax.fit --
 def parse_tie(text: str) -> tuple[str, dict[str, float]]:
     """`--tie` text `"DRIVER=TERM[,TERM...]"` (TERM: `NAME`, `-NAME` or `COEF*NAME`)
     as `(driver, {name: coefficient})`; the driver's own coefficient is 1."""
@@ -414,7 +414,7 @@ def record_start(system, doc, table, log, system_path):
     return y0, t0, t1, controls
 
 
-# -- point-mass descent (issue 13) ------------------------------------------------
+# -- point-mass descent ------------------------------------------------
 
 
 def _is_descent(system) -> bool:
@@ -494,7 +494,7 @@ def _fit_records(args, system, doc, table, log_paths, loaded) -> _Records:
     for k, (log_path, (log, map_path)) in enumerate(zip(log_paths, loaded, strict=True)):
         _check_channels(table, log, args.system, log_path)
         log, held_log = split_for_validation(log, getattr(args, "validate", None))
-        if _is_descent(system):  # point-mass descent (issue 13): phases from the log
+        if _is_descent(system):  # point-mass descent: phases from the log
             system, rec, descent = _descent_record(system, table, log, len(log_paths))
         else:
             if table.get("t0") is not None or table.get("t1") is not None:
@@ -748,7 +748,7 @@ def _exit_code(result, allow_misfit: bool, descent_misfit: bool = False) -> int:
     return 0 if allow_misfit else 3
 
 
-# -- issue 9 (lambda_16 helper): --profile NAME... ------------------------------------
+# --(lambda_--profile NAME... ------------------------------------
 def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     """`--profile NAME...` and `--profile-levels L...` of `kitejax fit`.
 

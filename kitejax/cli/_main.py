@@ -31,12 +31,12 @@ __all__ = ["main"]
 CLI_MODULES: dict[str, str] = {
     "planar-parachute-load": "kitejax.cli._planar",
     "canopy-payload": "kitejax.cli._canopy",
-    # tethered multi-body kinds (issue 9)
+    # tethered multi-body kinds
     "wind-kite": "kitejax.cli._tethered",
     "canopy-riser-payload": "kitejax.cli._tethered",
-    # point-mass descent under recovery phases (issue 13)
+    # point-mass descent under recovery phases
     "point-mass-descent": "kitejax.cli._descent",
-    "ground-kite": "kitejax.cli._groundkite",  # issue 9, ground-kite
+    "ground-kite": "kitejax.cli._groundkite",  # -kite
 }
 
 
@@ -119,14 +119,14 @@ def _build_parser() -> argparse.ArgumentParser:
         help="growing-horizon continuation: fit the record up to these times (s) "
         "first (unstable systems, poor starts)",
     )
-    # issue 10 (fit helper): the whole initial state free
+    # the whole initial state free
     fi.add_argument(
         "--free-initial",
         action="store_true",
         help="also free the whole initial state (position, velocity, rates and the "
         "attitude as y0.attitude[0..2], a rotation from the start attitude)",
     )
-    # issue 10 (calib helper): preset ties from the command line (kitejax.fit ties=)
+    # preset ties from the command line (kitejax.fit ties=)
     fi.add_argument(
         "--ties",
         choices=("preset", "none"),
@@ -157,7 +157,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="exit 0 (not 3) when the fit converged but the model does not explain "
         "a channel (the verdict is still printed and written to fit.json)",
     )
-    # issue 9 (lambda_16 helper): --profile NAME... (profile-likelihood intervals)
+    # (lambda_--profile NAME... (profile-likelihood intervals)
     from ._fit import add_profile_arguments
 
     add_profile_arguments(fi)
@@ -190,7 +190,7 @@ def _add_force(p: argparse.ArgumentParser) -> None:
     )
 
 
-# --- Monte Carlo and sensitivity studies (issue 11) ---
+# --- Monte Carlo and sensitivity studies ---
 def _add_study_parsers(sub) -> None:
     mc = sub.add_parser("montecarlo", help="Monte Carlo of a system file's [montecarlo]")
     mc.add_argument("file", help="system file with [montecarlo] (or a file naming one)")

@@ -119,7 +119,7 @@ def predict_command(args: argparse.Namespace) -> int:
     log, map_path = load_log_arg(args.log, args.map)
     doc = load_toml(args.system)
     base = load_system(doc)
-    if hasattr(base, "with_phase_times"):  # point-mass descent (issue 13)
+    if hasattr(base, "with_phase_times"):  # point-mass descent
         from ..identify._descent import bind_log_phases
 
         base = bind_log_phases(base, log)

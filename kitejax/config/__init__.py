@@ -2,7 +2,7 @@
 errors lives at the bottom, `kitejax._toml`).
 """
 
-# --- Monte Carlo and sensitivity study tables (issue 11) ---
+# --- Monte Carlo and sensitivity study tables ---
 from ._montecarlo import MonteCarloConfig as MonteCarloConfig
 from ._montecarlo import RunCase as RunCase
 from ._montecarlo import load_montecarlo as load_montecarlo

@@ -153,7 +153,7 @@ def load_run_case(doc: TomlDoc) -> RunCase:
         c = load_case(doc)
         return RunCase(c.system, c.y0, c.controls, c.t1, c.n_save, c.rtol, c.atol,
                        c.max_steps, c.name, doc)  # fmt: skip
-    if kind == "point-mass-descent":  # issue 13
+    if kind == "point-mass-descent":
         from ._descent_io import load_case as load_descent
 
         c = load_descent(doc)

@@ -60,12 +60,12 @@ def _groundkite_scenario(system, doc: TomlDoc):
 _SCENARIOS = {
     "planar-parachute-load": _planar_scenario,
     "canopy-payload": _canopy_scenario,
-    # tethered multi-body kinds (issue 9)
+    # tethered multi-body kinds
     "wind-kite": _tethered_scenario,
     "canopy-riser-payload": _tethered_scenario,
-    # point-mass descent (issue 13)
+    # point-mass descent
     "point-mass-descent": _descent_scenario,
-    "ground-kite": _groundkite_scenario,  # issue 9, ground-kite
+    "ground-kite": _groundkite_scenario,  # -kite
 }
 
 

@@ -18,12 +18,12 @@ __all__ = ["SYSTEM_KINDS", "load_system", "system_kind"]
 SYSTEM_KINDS: dict[str, str] = {
     "planar-parachute-load": "kitejax.config._planar_io:from_toml",
     "canopy-payload": "kitejax.config._canopy_io:from_toml",
-    # tethered multi-body kinds (issue 9)
+    # tethered multi-body kinds
     "wind-kite": "kitejax.config._tethered_io:from_toml",
     "canopy-riser-payload": "kitejax.config._tethered_io:from_toml",
-    # point-mass descent under recovery phases (issue 13)
+    # point-mass descent under recovery phases
     "point-mass-descent": "kitejax.config._descent_io:from_toml",
-    # ground-tethered kite with its control unit on a winch tether (issue 9)
+    # ground-tethered kite with its control unit on a winch tether
     "ground-kite": "kitejax.config._groundkite_io:from_toml",
 }
 

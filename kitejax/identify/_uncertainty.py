@@ -303,7 +303,7 @@ def analyse(
     )
 
 
-# -- issue 10 (calib helper): named combinations the record cannot determine --
+# -- named combinations the record cannot determine --
 
 
 def _marginal_fisher(M: np.ndarray, keep: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from ._flightlog import Channel as Channel
 from ._flightlog import FlightLog as FlightLog
 from ._flightlog import SensorPlacement as SensorPlacement
 
-# point-mass descent (issue 13)
+# point-mass descent
 from ._log_presets import altimeter_map_text as altimeter_map_text
 from ._log_presets import kitepower_log as kitepower_log
 from ._log_presets import kitepower_map_text as kitepower_map_text

@@ -607,7 +607,7 @@ def parse_channel_map(doc: TomlDoc) -> ChannelMap:
     time = _parse_time(root)
     filters = _parse_filters(doc, root)
     specs = _parse_channels(doc, root, meta)
-    # phase column (issue 13: descent fits)
+    # phase column
     ph_sec = root.sub("phases")
     phase_column = ph_sec.get_str("column", None)
     ph_sec.finish()

@@ -3,7 +3,7 @@
 - `telemega_log(path)`: Altus Metrum TeleMega CSV export (`ao-dump`/AltosUI "Export
   CSV"), e.g. the Prometheus rocket log of RocketPy's data set.
 - `altimeter_map_text(...)`: a generic altimeter (time, altitude, optional phase column,
-  accelerometer and GNSS) for rocketry and airdrop recorders (issue 13).
+  accelerometer and GNSS) for rocketry and airdrop recorders.
 - `kitepower_log(path)`: Kitepower / TU Delft flight-data CSV (awegroup/
   Flightdata08102019, CC-BY 4.0), one pumping cycle per file.
 

@@ -32,7 +32,7 @@ from ._controls import ConstantControl as ConstantControl
 from ._controls import ControlSchedule as ControlSchedule
 from ._controls import NoControl as NoControl
 
-# point-mass descent (issue 13)
+# point-mass descent
 from ._descent import drag_acceleration as drag_acceleration
 from ._descent import opening_fraction as opening_fraction
 from ._descent import smooth_step_rate as smooth_step_rate
@@ -65,18 +65,18 @@ from ._geometry import canopy_volume as canopy_volume
 from ._geometry import cloth_mass as cloth_mass
 from ._geometry import enclosed_air_mass as enclosed_air_mass
 from ._geometry import ribless_guide_surface as ribless_guide_surface
-from ._kite_aero import KiteAero as KiteAero  # ground-kite (issue 9)
+from ._kite_aero import KiteAero as KiteAero  # ground-kite
 from ._payload import compose_mass_properties as compose_mass_properties
 from ._payload import point_mass as point_mass
 from ._payload import point_mass_inertia as point_mass_inertia
 from ._payload import rigid_payload as rigid_payload
 
-# tethers (issue 9)
+# tethers
 from ._tether import AbstractReel as AbstractReel
 from ._tether import AbstractTether as AbstractTether
 from ._tether import ElasticLink as ElasticLink
 from ._tether import FixedLength as FixedLength
-from ._tether import LoggedReel as LoggedReel  # ground-kite (issue 9)
+from ._tether import LoggedReel as LoggedReel  # ground-kite
 from ._tether import LumpedThread as LumpedThread
 from ._tether import ReelSchedule as ReelSchedule
 from ._tether import RigidLink as RigidLink

@@ -276,7 +276,7 @@ class ReelSchedule(AbstractReel):
         }
 
 
-# ------------------------------------------------- logged reel (ground-kite, issue 9)
+# ------------------------------------------------- logged reel (ground-kite)
 def _fd_slopes(ts, ys):
     """Knot slopes of a Catmull-Rom-type cubic Hermite interpolant: the second-order
     three-point derivative inside, one-sided differences at the two ends (the same

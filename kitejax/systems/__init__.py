@@ -7,14 +7,14 @@ The planar parachute-load system of the 1964 report with its stability analysis,
 from ._base import AbstractSystem as AbstractSystem
 from ._base import ParamRef as ParamRef
 from ._canopy import CanopyPayload as CanopyPayload
-from ._canopy import PreparedCanopyPayload as PreparedCanopyPayload  # issue 11
+from ._canopy import PreparedCanopyPayload as PreparedCanopyPayload
 from ._canopy import canopy_initial_state as canopy_initial_state
 
-# point-mass descent (issue 13)
+# point-mass descent
 from ._descent import DescentPhase as DescentPhase
 from ._descent import PointMassDescent as PointMassDescent
 
-# tethered multi-body systems (issue 9)
+# tethered multi-body systems
 from ._multibody import Body as Body
 from ._multibody import BodyPoint as BodyPoint
 from ._multibody import FreeEnd as FreeEnd
