@@ -1,10 +1,13 @@
 """Release conditions by name: initial-state entries a Monte Carlo may spread.
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 A name `release.X` replaces one user-level quantity of the nominal initial state and
 rebuilds the flat state (one member; vmap for batches):
 
 - canopy-payload: `release.altitude` (m), `release.x_N`, `release.y_E` (m),
-  `release.theta_deg`, `release.gamma_deg`, `release.phi_deg` (the seed's swing
+  `release.theta_deg`, `release.gamma_deg`, `release.phi_deg` (the paper's swing
   angles, docs/model/frames.md), `release.speed` (m/s: magnitude of the ground-relative
   velocity, its NED direction kept), `release.p`, `release.q`, `release.r` (rad/s).
   Changing the attitude keeps the NED velocity (the koush's motion at release).

@@ -38,7 +38,7 @@ C_z1 = 0.0
 C_T = [...]; C_N = [...]; C_m = [...]     # axisymmetric
 [aero.C_x]                   # seed/polynomial: monomial name -> weight ("a1d2" =
 const = 1.66                 # alpha delta^2, see kitejax._aero); seed: only the
-a1 = -1.0                    # seed's monomials (a0..3 x d0..3 and b2 for C_x,
+a1 = -1.0                    # the paper's monomials (a0..3 x d0..3 and b2 for C_x,
                              # a0..4 x d0..4 for C_y)
 [aero.C_y] / [aero.C_z] (polynomial) / [aero.m_x] / [aero.m_y] / [aero.m_z]
 
@@ -216,7 +216,7 @@ def _aero(doc: TomlDoc):
                     arr[i, k] = w
                 else:
                     raise doc.error(
-                        f"monomial '{name}' is not in the seed's {key} structure (alpha "
+                        f"monomial '{name}' is not in the paper's {key} structure (alpha "
                         f"powers 0..{n - 1} times delta powers 0..{n - 1}"
                         + (", plus b2" if key == "C_x" else "")
                         + '); use model = "polynomial" for other terms',

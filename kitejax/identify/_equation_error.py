@@ -1,5 +1,8 @@
 """Equation-error start values from a flight log (canopy systems).
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 The aerodynamic weights enter the 6-DOF equations linearly (coefficient =
 `features @ weights`, and Kirchhoff's equations are solved linearly for the
 accelerations), so once the states and their derivatives are reconstructed from the
@@ -12,7 +15,7 @@ reconstruction for a [`CanopyPayload`][kitejax.CanopyPayload] log:
   scale of its measurement model removed), smoothed and differentiated by a local
   quadratic (Savitzky-Golay) fit over `smooth_rate` seconds (attitude, velocity and
   specific force are smoothed over `smooth`);
-- attitude `q`: the attitude channel (quaternion, 3-2-1 Euler or the seed's angles),
+- attitude `q`: the attitude channel (quaternion, 3-2-1 Euler or the paper's angles),
   interpolated;
 - velocity `v` (of the reference point O over the ground, body axes): GNSS velocity
   with the antenna's lever arm removed; position from GNSS position or barometric

@@ -1,5 +1,8 @@
 """Canopy aerodynamics: flow angles, polynomial coefficient models, force and moment.
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 Conventions (docs/model/aerodynamics.md). Body axes: `x` along the symmetry axis from
 the canopy towards the koush (down in a steady descent), `y` in the glide plane, `z`
 completing the right-handed frame. `v_D` is the velocity of the centre of pressure D
@@ -11,14 +14,14 @@ completing the right-handed frame. `v_D` is the velocity of the centre of pressu
 
 so a positive `C_x` is a drag along `-x` for the nominal descent. The centre of pressure
 of a canopy lies on the canopy side of the koush: `r_D = (-l_D, 0, 0)` with `l_D > 0`
-(this is the sign that reproduces the seed's `V_Dy = V_Oy - omega_z l_D`,
+(this is the sign that reproduces the paper's `V_Dy = V_Oy - omega_z l_D`,
 `V_Dz = V_Oz + omega_y l_D`).
 
 Angles of the flow:
 
 - total angle of attack `alpha1 = atan2(sqrt(v_y^2 + v_z^2), v_x)` in `[0, pi]`;
-- the seed's sideslip `beta1 = atan(v_z / v_y)` as printed: it jumps by `pi` where
-  `v_y` changes sign, so the seed's model assumes gliding flight with `v_y` of one sign
+- the paper's sideslip `beta1 = atan(v_z / v_y)` as printed: it jumps by `pi` where
+  `v_y` changes sign, so the paper's model assumes gliding flight with `v_y` of one sign
   ([`seed_beta_domain_ok`][] flags states that leave that domain);
 - a smooth sideslip `asin(v_z / |v_D|)` and a signed glide-plane angle of attack
   `atan2(v_y, v_x)` for general use (both smooth at axial flow).
@@ -111,7 +114,7 @@ def total_angle_of_attack(v_D: Float[ArrayLike, "3"]) -> Scalar:
 
 
 def seed_angles(v_D: Float[ArrayLike, "3"]) -> tuple[Scalar, Scalar]:
-    """The seed's angles of attack and sideslip of the main canopy.
+    """The paper's angles of attack and sideslip of the main canopy.
 
     `alpha1 = atan2(sqrt(v_y^2 + v_z^2), v_x)`, `beta1 = atan(v_z / v_y)` as printed
     (in `(-pi/2, pi/2)`; `+-pi/2` at `v_y = 0`). `beta1` is discontinuous where `v_y`
@@ -135,11 +138,11 @@ def seed_angles(v_D: Float[ArrayLike, "3"]) -> tuple[Scalar, Scalar]:
 def seed_beta_domain_ok(
     v_D: Float[ArrayLike, "3"], sign: float = 1.0, *, min_ratio: float = 0.0
 ) -> Bool[Array, ""]:
-    """Whether `v_D` lies in the domain of the seed's printed sideslip `beta1`.
+    """Whether `v_D` lies in the domain of the paper's printed sideslip `beta1`.
 
-    The seed's model assumes gliding flight with `v_Dy` of one sign (`sign * v_Dy > 0`;
+    The paper's model assumes gliding flight with `v_Dy` of one sign (`sign * v_Dy > 0`;
     `sign = +1` when the `y` axis points in the glide direction). Outside it `beta1`
-    jumps by `pi` and the seed polynomial's `C_z` is discontinuous: use
+    jumps by `pi` and the paper polynomial's `C_z` is discontinuous: use
     `beta="smooth"` for general flight.
 
     **Arguments:**
@@ -568,7 +571,7 @@ class PolynomialAero(AbstractLinearCanopyAero):
     - `r_D`: centre of pressure in body axes (m), default the origin.
     - `beta`: `"smooth"` (default; `asin(v_z / |v_D|)`) or `"seed"` (the printed
       `atan(v_z / v_y)`, valid for `v_y` of one sign, see [`seed_beta_domain_ok`][]).
-    - `alpha`: `"total"` (default; the seed's `alpha1`, in `[0, pi]`, a cone at axial
+    - `alpha`: `"total"` (default; the paper's `alpha1`, in `[0, pi]`, a cone at axial
       flow) or `"plane"` (the signed angle of attack in the glide plane,
       [`glide_plane_angle_of_attack`][] `= atan2(v_y, v_x)`). With `alpha="plane"` and
       `beta="smooth"` every coefficient is a smooth function of `v_D` at axial flow too
@@ -751,17 +754,17 @@ def seed_main_canopy_aero(
     m_z: Mapping[str, float] | None = None,
     beta: Literal["seed", "smooth"] = "seed",
 ) -> PolynomialAero:
-    """The seed's polynomial structure for the main (steerable) canopy
+    """The paper's polynomial structure for the main (steerable) canopy
     (docs/model/aerodynamics.md).
 
-    - `C_x = sum_{i,k=0..3} C_x[i, k] alpha1^i delta^k + C_x4 beta1^2`; the seed's
-      `C_x0, C_x1, ..., C_x01, C_x11, ..., C_x33` are `C_x[i, k]` with the seed's
+    - `C_x = sum_{i,k=0..3} C_x[i, k] alpha1^i delta^k + C_x4 beta1^2`; the paper's
+      `C_x0, C_x1, ..., C_x01, C_x11, ..., C_x33` are `C_x[i, k]` with the paper's
       index pair `ik` (first alpha power, then delta power; `C_x1` is `[1, 0]`).
       Weight names `C_x[const]`, `C_x[a1]`, ..., `C_x[a3d3]`, `C_x[b2]`.
     - `C_y = sum_{i,k=0..4} C_y[i, k] alpha1^i delta^k` (the same index convention).
     - `C_z = (C_z0 + C_z1 alpha1)(beta1 + deltaDelta)`, expanded to the monomials
       `b1, dd1, a1b1, a1dd1` with weights `C_z0, C_z0, C_z1, C_z1`. The expansion makes
-      the four weights independent parameters (a strict generalisation: the seed's model
+      the four weights independent parameters (a strict generalisation: the paper's model
       is the case of equal pairs); fix them or free them as the data allow.
     - moments: user-chosen terms as mappings monomial name -> weight. Default
       structures (zero weights, ready to be fitted): `m_x`, `m_y`: `{b1, dd1}` (odd in
@@ -771,7 +774,7 @@ def seed_main_canopy_aero(
     The centre of pressure is on the axis at `l_D` from the koush, on the canopy side:
     `r_D = (-l_D, 0, 0)`.
 
-    Domain: the seed's structure describes gliding flight (`alpha1 > 0`, `v_Dy > 0`).
+    Domain: the paper's structure describes gliding flight (`alpha1 > 0`, `v_Dy > 0`).
     At purely axial flow the odd powers of `alpha1 = |v_perp| / v_x` make the
     coefficients non-differentiable (a cone; the returned gradient is the symmetric
     subgradient 0) and the printed `beta1` is undefined, so a linearisation of this
@@ -786,7 +789,7 @@ def seed_main_canopy_aero(
     - `C_x`: (4, 4) array `[alpha power, delta power]` (default zeros).
     - `C_x4`: weight of `beta1^2` in `C_x`.
     - `C_y`: (5, 5) array `[alpha power, delta power]` (default zeros).
-    - `C_z0`, `C_z1`: the seed's side-force weights.
+    - `C_z0`, `C_z1`: the paper's side-force weights.
     - `m_x`, `m_y`, `m_z`: moment terms (see above).
     - `beta`: `"seed"` (default: the printed `atan(v_z / v_y)`, for gliding flight with
       `v_y > 0`) or `"smooth"`.
@@ -851,7 +854,7 @@ def _alpha_over_r(vx, u):
 
 
 class AxisymmetricAero(AbstractLinearCanopyAero):
-    """Axisymmetric canopy (round canopies, the seed's braking parachute).
+    """Axisymmetric canopy (round canopies, the paper's braking parachute).
 
     With `alpha = alpha1` the total angle of attack and `e = (0, v_y, v_z) / r` the unit
     cross-flow direction (`r = sqrt(v_y^2 + v_z^2)`):
@@ -865,7 +868,7 @@ class AxisymmetricAero(AbstractLinearCanopyAero):
       `n = x x e = (0, -e_z, e_y)` of that plane: `(m_x, m_y, m_z) = C_m n`; positive
       `C_m` turns the axis towards the relative flow (reduces alpha).
 
-    These are the seed's `C_x3, C_y3, C_z3` (and `m_y3, m_z3`). `C_N` and `C_m` have no
+    These are the paper's `C_x3, C_y3, C_z3` (and `m_y3, m_z3`). `C_N` and `C_m` have no
     constant term (the normal direction is undefined at zero incidence); each term is
     evaluated as `alpha^(k-1) (alpha / r) (v_y, v_z)`, smooth at axial flow, so values
     and gradients are exact there. The model is invariant under rotations about the

@@ -1,7 +1,10 @@
 """Atmosphere models: air density (and, where defined, temperature and pressure) versus
 height above ground.
 
-- [`ConstantDensity`][]: the seed's assumption (density changes over the flight are
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
+- [`ConstantDensity`][]: the paper's assumption (density changes over the flight are
   "extremely small"); it defines a density only.
 - [`ISA`][]: the International Standard Atmosphere (ICAO 1993 / US 1976 below 20 km),
   with the sea-level temperature, pressure and tropospheric lapse rate as differentiable
@@ -101,7 +104,7 @@ class AbstractThermodynamicAtmosphere(AbstractAtmosphere):
 
 
 class ConstantDensity(AbstractAtmosphere):
-    """Air density independent of height (the seed's assumption).
+    """Air density independent of height (the paper's assumption).
 
     Temperature and pressure are not defined by this model (a barometric measurement
     model needs an [`ISA`][]).

@@ -1,17 +1,20 @@
 """Rigid bodies in a fluid: mass properties, apparent mass and Kirchhoff's equations.
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 Conventions (docs/model/frames.md, docs/model/kirchhoff.md):
 
 - Body axes with origin at the koush O; generalised velocity `nu = [v; w]` with `v` the
   velocity of O and `w` the angular velocity, both in body axes.
 - Inertia about O: `J_xx, J_yy, J_zz` are the moments of inertia and
   `J_xy, J_xz, J_yz` the *products* of inertia (`J_xy = integral of x y dm`), as in the
-  seed's equations, so that the inertia tensor is
+  paper's equations, so that the inertia tensor is
   `J_O = [[J_xx, -J_xy, -J_xz], [-J_xy, J_yy, -J_yz], [-J_xz, -J_yz, J_zz]]`.
 - Rigid mass matrix about O: `M_RB = [[m I, -m S(r_c)], [m S(r_c), J_O]]`.
 - Apparent (added) mass `Lambda` is a symmetric 6x6 matrix about O stored as its 21
   upper-triangle entries `lambda_ij` (1-based, `i <= j`); `Lambda[j, i] = Lambda[i, j]`.
-  Its entries enter the matrix with their own sign (the seed's `J_xy - lambda_45`
+  Its entries enter the matrix with their own sign (the paper's `J_xy - lambda_45`
   combination is `M[3, 4] = -J_xy + lambda_45`).
 
 Kirchhoff's equations in the relative-wind form (docs/model/kirchhoff.md):
@@ -273,7 +276,7 @@ class ApparentMass(eqx.Module):
     Every entry `lambda_ij` (`1 <= i <= j <= 6`, indices of `u, v, w, p, q, r`) is a
     named, fittable parameter; the presets only choose which entries start nonzero:
 
-    - [`ApparentMass.one_plane`][]: glide plane x-y (z -> -z) symmetry, the seed's
+    - [`ApparentMass.one_plane`][]: glide plane x-y (z -> -z) symmetry, the paper's
       twelve entries `lambda_11, 12, 16, 22, 26, 66, 33, 34, 35, 44, 45, 55`;
     - [`ApparentMass.two_plane`][]: additionally x-z symmetry:
       `lambda_12 = lambda_16 = lambda_34 = lambda_45 = 0`;
@@ -337,7 +340,7 @@ class ApparentMass(eqx.Module):
 
     @classmethod
     def one_plane(cls, **entries: float) -> ApparentMass:
-        """Glide-plane symmetry: only the seed's twelve entries may be given."""
+        """Glide-plane symmetry: only the paper's twelve entries may be given."""
         _check_allowed(entries, _ONE_PLANE, "one-plane")
         return cls.from_entries(**entries)._with_preset("one-plane")
 

@@ -1,4 +1,8 @@
-"""Frames and attitude: quaternions, direction cosine matrices, Euler and seed angles.
+"""Frames and attitude: quaternions, direction cosine matrices, Euler angles and the
+paper's angles.
+
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
 
 Conventions (docs/model/frames.md):
 
@@ -8,17 +12,17 @@ Conventions (docs/model/frames.md):
   `v_ned = R(q) @ v_body` with `R = quat_to_dcm(q)`, and `q1 ⊗ q2` composes as
   `R(q1 ⊗ q2) = R(q1) @ R(q2)`.
 - Standard 3-2-1 (yaw-pitch-roll) Euler angles: `R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`.
-- The seed's angles theta (swing in the glide plane), gamma (lateral swing), phi
+- The paper's angles theta (swing in the glide plane), gamma (lateral swing), phi
   (heading) are the 3-2-1 Euler angles of the auxiliary frame `A = (-z, y, x)` of the
   body relative to NED, with phi = yaw, gamma = pitch, theta = roll. With
   `P = [[0, 0, -1], [0, 1, 0], [1, 0, 0]]` (body components -> A components),
-  `R_body = R_A @ P` where `R_A = euler321_to_dcm(phi, gamma, theta)` is the seed's
+  `R_body = R_A @ P` where `R_A = euler321_to_dcm(phi, gamma, theta)` is the paper's
   matrix of direction cosines `a_ij` (its printed first row `a_12 = cos(gamma) cos(phi)`
   is `a_11`, and `a_21 = cos(gamma) sin(phi)` is missing from the print). All angles
   zero is a canopy hanging straight above its koush: body `x` along NED down.
-  (The seed's position equations (5) pair `V_oz` with `+a_i1`; with the right-handed
+  (The paper's position equations (5) pair `V_oz` with `+a_i1`; with the right-handed
   body frame of docs/model/frames.md the auxiliary `x` axis is `-z`, so NED components are
-  `a_i1 (-v_z) + a_i2 v_y + a_i3 v_x`: we follow the model pages, the seed's sign of `z`
+  `a_i1 (-v_z) + a_i2 v_y + a_i3 v_x`: we follow the model pages, the paper's sign of `z`
   there is another of its print slips or a left-handed convention.)
 
 Every function handles one example (use `jax.vmap` for batches) and is differentiable.
@@ -56,7 +60,7 @@ __all__ = [
 # import time takes the precision in force *then* (float32 if the caller switches on
 # x64 after importing kitejax, as the CLI does), and would carry float32 rounding into
 # every float64 computation afterwards.
-# Body components -> components in the seed's auxiliary frame A = (-z, y, x).
+# Body components -> components in the paper's auxiliary frame A = (-z, y, x).
 _P_BODY_TO_AUX = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
 # The same rotation as a quaternion: -90 deg about body y.
 _Q_BODY_TO_AUX = np.array([np.sqrt(0.5), 0.0, -np.sqrt(0.5), 0.0])
@@ -365,7 +369,7 @@ def euler321_from_quat(q: Float[ArrayLike, "4"]) -> tuple[Scalar, Scalar, Scalar
 
 
 def seed_angles_to_dcm(theta: ArrayLike, gamma: ArrayLike, phi: ArrayLike) -> Mat3:
-    """Body -> NED rotation matrix from the seed's angles.
+    """Body -> NED rotation matrix from the paper's angles.
 
     **Arguments:**
 
@@ -380,7 +384,7 @@ def seed_angles_to_dcm(theta: ArrayLike, gamma: ArrayLike, phi: ArrayLike) -> Ma
 
 
 def dcm_to_seed_angles(R: Float[ArrayLike, "3 3"]) -> tuple[Scalar, Scalar, Scalar]:
-    """The seed's angles of a body -> NED rotation matrix.
+    """The paper's angles of a body -> NED rotation matrix.
 
     Singular at `gamma = +-pi/2` (canopy axis horizontal, pointing along the glide
     plane's normal); there theta is set to 0 (see [`dcm_to_euler321`][]).
@@ -396,11 +400,11 @@ def dcm_to_seed_angles(R: Float[ArrayLike, "3 3"]) -> tuple[Scalar, Scalar, Scal
 
 
 def quat_from_seed_angles(theta: ArrayLike, gamma: ArrayLike, phi: ArrayLike) -> Quat:
-    """Attitude quaternion (body -> NED) from the seed's angles.
+    """Attitude quaternion (body -> NED) from the paper's angles.
 
     **Arguments:**
 
-    - `theta`, `gamma`, `phi`: the seed's angles (rad), see [`seed_angles_to_dcm`][].
+    - `theta`, `gamma`, `phi`: the paper's angles (rad), see [`seed_angles_to_dcm`][].
 
     **Returns:** the unit quaternion, sign chosen with `w >= 0`.
     """
@@ -409,7 +413,7 @@ def quat_from_seed_angles(theta: ArrayLike, gamma: ArrayLike, phi: ArrayLike) ->
 
 
 def seed_angles_from_quat(q: Float[ArrayLike, "4"]) -> tuple[Scalar, Scalar, Scalar]:
-    """The seed's angles of an attitude quaternion.
+    """The paper's angles of an attitude quaternion.
 
     **Arguments:**
 
@@ -423,19 +427,19 @@ def seed_angles_from_quat(q: Float[ArrayLike, "4"]) -> tuple[Scalar, Scalar, Sca
 def seed_angle_rates(
     theta: ArrayLike, gamma: ArrayLike, omega_body: Float[ArrayLike, "3"]
 ) -> Float[Array, "3"]:
-    """Rates of the seed's angles from the body angular velocity.
+    """Rates of the paper's angles from the body angular velocity.
 
     Derived here from the 3-2-1 kinematics of the auxiliary frame, whose angular
     velocity components are `(p, q, r) = (-omega_z, omega_y, omega_x)`:
     `theta' = p + (q sin(theta) + r cos(theta)) tan(gamma)`,
     `gamma' = q cos(theta) - r sin(theta)`,
     `phi' = (q sin(theta) + r cos(theta)) / cos(gamma)`.
-    (The seed's printed eq. 3 differs in signs and drops the `omega_x` terms; the
+    (The paper's printed eq. 3 differs in signs and drops the `omega_x` terms; the
     quaternion state never uses these rates, which are for output and checks.)
 
     **Arguments:**
 
-    - `theta`, `gamma`: the seed's swing angles (rad); singular at `cos(gamma) = 0`.
+    - `theta`, `gamma`: the paper's swing angles (rad); singular at `cos(gamma) = 0`.
     - `omega_body`: body angular velocity (rad/s).
 
     **Returns:** `[theta', gamma', phi']` (rad/s).

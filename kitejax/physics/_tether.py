@@ -1,5 +1,8 @@
 """Tethers: weightless rigid link, weightless elastic link, lumped-mass elastic thread.
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 One interface, [`AbstractTether`][] (docs/model/tethers.md). A tether joins end `a` to end
 `b`; the assembly (`kitejax.systems.MultiBody`) gives it the positions and velocities
 of its two end points in NED and its unstretched length `L(t)` with its rates (a winch
@@ -10,7 +13,7 @@ Conventions:
 
 - Tension `T >= 0` pulls the ends together: with `e` the unit vector from end `a` to
   end `b`, the force on `a` is `+T e`, on `b` it is `-T e`.
-- Hooke's law of the seed, `f = m_T0 / m_T = 1 + alpha T`, is the strain law
+- Hooke's law of the paper, `f = m_T0 / m_T = 1 + alpha T`, is the strain law
   `eps = alpha T`, `EA = 1 / alpha` (force units); Kelvin-Voigt damping adds
   `c_d eps'` (`c_d` in N s, per unit strain rate). With a changing `L(t)` the strain
   rate is the material one, `eps' = |d|' / l0 - |d| l0' / l0^2`.
@@ -510,7 +513,7 @@ def _link_geometry(ends: TetherEnds):
 
 
 class RigidLink(AbstractTether):
-    """Weightless inextensible link of length `L(t)` (seed eq 4): a bilateral
+    """Weightless inextensible link of length `L(t)` (the paper's eq. 4): a bilateral
     constraint solved by the assembly (see the module docstring).
 
     **Arguments:**
@@ -618,7 +621,7 @@ class LumpedThread(AbstractTether):
     **Arguments:**
 
     - `L0`: unstretched length (m).
-    - `EA`: axial stiffness (N) (`1 / alpha` of the seed's `f = 1 + alpha T`).
+    - `EA`: axial stiffness (N) (`1 / alpha` of the paper's `f = 1 + alpha T`).
     - `m_T0`: unstretched linear density (kg/m).
     - `d`: diameter (m).
     - `C_N`, `C_f`: normal and tangential drag coefficients.

@@ -1,9 +1,12 @@
 """A single canopy with payload in 6-DOF: the everyday drop-test article
 (docs/model/kirchhoff.md).
 
+"The paper" below is *Mathematical Model of Spatial Motion of the Controlled
+Parachute-Tether System of the Wind Kite Type* (docs/references.md).
+
 One rigid body (canopy + payload mass properties about the koush O), an apparent-mass
 matrix acting on the motion relative to the air, an aerodynamic model (any
-`AbstractCanopyAero`: the seed's polynomial preset, a general polynomial model or the
+`AbstractCanopyAero`: the paper's polynomial preset, a general polynomial model or the
 axisymmetric C_T/C_N/C_m model), an atmosphere, a wind profile and gravity.
 
 State `y` (13): `[x_N, y_E, z_D, q0, q1, q2, q3, u, v, w, p, q, r]`: position of O in
@@ -241,7 +244,7 @@ class CanopyPayload(AbstractSystem):
 
         **Returns:** a dict with `position_ned`, `altitude`, `velocity_ned`, `v_body`,
         `omega_body`, `quat` (normalised), `euler321` (yaw, pitch, roll), `seed_angles`
-        (theta, gamma, phi), `alpha1`, `beta1` (the seed's angles of the flow at the
+        (theta, gamma, phi), `alpha1`, `beta1` (the paper's angles of the flow at the
         centre of pressure; `beta1` as printed, valid while `v_Dy` keeps one sign),
         `beta1_domain_ok`, `sideslip` (smooth, `asin(v_Dz/|v_D|)`), `airspeed` (at the
         centre of pressure), `dynamic_pressure`, `aero_force_body`, `aero_moment_body`
