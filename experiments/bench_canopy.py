@@ -6,7 +6,10 @@ a 60 s trajectory loss, and the throughput of a vmapped ensemble against a loop 
 single simulations (same process, same tolerances). Times are the median of repeats
 after a warm-up call (compile reported separately).
 
-    .venv/bin/python experiments/bench_canopy.py [--members 32] [--out DIR]
+    .venv/bin/python experiments/bench_canopy.py [--members 32] [--out DIR] [--write-docs]
+
+With `--write-docs` the table also replaces this benchmark's block of
+`docs/benchmarks.md`.
 """
 
 import argparse
@@ -44,6 +47,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--members", type=int, default=32)
     p.add_argument("--out", default=os.path.join(HERE, "out", "bench_canopy"))
+    p.add_argument("--write-docs", action="store_true",
+                   help="write the table into docs/benchmarks.md")  # fmt: skip
     args = p.parse_args()
     system = kj.load_system(FILE)
     y0 = kj.canopy_initial_state((0.0, 0.0, -1000.0), seed_angles=(0.25, 0.1, 0.0),
@@ -138,7 +143,43 @@ def main():
         print(f"{k:42s} {v:.4g}" if isinstance(v, float) else f"{k:42s} {v}")
     os.makedirs(args.out, exist_ok=True)
     kj.atomic_write_text(os.path.join(args.out, "bench.json"), json.dumps(res, indent=2))
+    table = markdown_table(res)
+    kj.atomic_write_text(os.path.join(args.out, "table.md"), table + "\n")
     print(f"wrote {os.path.abspath(args.out)}")
+    if args.write_docs:
+        from _bench_common import write_docs
+
+        command = f"python experiments/bench_canopy.py --members {B}"
+        print(write_docs("bench_canopy", table, command))
+
+
+def markdown_table(r: dict) -> str:
+    """The benchmark's result as the markdown table of the benchmarks page."""
+    B = r["ensemble_members"]
+    rows = [
+        ("one right-hand-side evaluation (inside a compiled loop)",
+         f"{r['rhs_eval_in_compiled_loop_us']:.2g} us"),
+        ("one right-hand-side evaluation (jitted Python call, dispatch-bound)",
+         f"{r['rhs_eval_python_call_us']:.3g} us"),
+        ("60 s simulation, first call incl. compile",
+         f"{r['sim_60s_first_call_incl_compile_s']:.3g} s"),
+        ("60 s simulation, later calls",
+         f"{r['sim_60s_s']:.3g} s ({r['sim_60s_steps']} steps)"),
+        ("gradient of a 60 s trajectory loss (reverse mode), first call / later",
+         f"{r['grad_60s_first_call_incl_compile_s']:.3g} s / {r['grad_60s_s']:.3g} s"),
+        (f"ensemble of {B} members (vmap), first call incl. compile / later",
+         f"{r['ensemble_vmap_first_call_incl_compile_s']:.3g} s / "
+         f"{r['ensemble_vmap_s']:.3g} s"),
+        ("same, chunked `lax.map` of 8-member vmaps",
+         f"{r['ensemble_chunked8_s']:.3g} s"),
+        (f"loop of {B} single (compiled) simulations",
+         f"{r['loop_of_single_sims_s']:.3g} s"),
+        ("vmap speed-up over the loop (same process)",
+         f"{r['vmap_speedup_vs_loop']:.2g}x ({r['members_per_s_vmap']:.3g} vs "
+         f"{r['members_per_s_loop']:.3g} members/s)"),
+    ]  # fmt: skip
+    return "\n".join(["| quantity | value |", "|---|---|"]
+                     + [f"| {a} | {b} |" for a, b in rows])  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -17,7 +17,11 @@ points. Timed in one process (later calls; compile reported separately):
 Accuracy: against diffrax Dopri8 at rtol 1e-12 on a few members, as the max position
 error (m) over the saved points.
 
-    python experiments/bench_canopy_ensemble.py [--members 1000] [--devices 2]
+    python experiments/bench_canopy_ensemble.py [--members 1000] [--devices 2] \
+        [--write-docs]
+
+With `--write-docs` the table also replaces this benchmark's block of
+`docs/benchmarks.md`.
 """
 
 import argparse
@@ -28,6 +32,8 @@ from _bench_common import entry, load_line, set_host_devices, timed, timed_once
 
 _p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 _p.add_argument("--members", type=int, default=1000)
+_p.add_argument("--write-docs", action="store_true",
+                help="write the table into docs/benchmarks.md")  # fmt: skip
 _p.add_argument("--devices", type=int, default=os.cpu_count() or 1)
 _p.add_argument("--loop-members", type=int, default=20)
 _p.add_argument("--scipy-members", type=int, default=2)
@@ -190,7 +196,49 @@ def report(res):
           "err pos m: max position error against Dopri8 rtol 1e-12)")  # fmt: skip
     os.makedirs(OUT, exist_ok=True)
     kj.atomic_write_text(os.path.join(OUT, "bench.json"), json.dumps(res, indent=2))
+    table = markdown_table(res)
+    kj.atomic_write_text(os.path.join(OUT, "table.md"), table + "\n")
     print(f"wrote {os.path.abspath(OUT)}")
+    if ARGS.write_docs:
+        from _bench_common import write_docs
+
+        command = ("python experiments/bench_canopy_ensemble.py "
+                   f"--members {res['members']} --devices {res['devices']}")  # fmt: skip
+        print(write_docs("bench_canopy_ensemble", table, command))
+
+
+_LABELS = {
+    "kitejax_lockstep_sharded": '`method="lockstep"`, {devices} devices',
+    "kitejax_lockstep_one_device": '`method="lockstep"`, `shard=False`',
+    "kitejax_vmap_diffrax": '`method="vmap"` (diffrax Tsit5)',
+    "kitejax_loop_of_single_jitted_simulate": "loop of single jitted `kj.simulate`",
+    "BASELINE_scipy_rk45_loop": "BASELINE scipy RK45 loop",
+}
+
+
+def markdown_table(res: dict) -> str:
+    """The per-method rows (after `report` added the speed-ups) as a markdown table."""
+    head = (
+        "| method | ms/member wall (cpu) | x faster than scipy | x faster than a loop "
+        "of single jitted calls | max position error | compile |\n"
+        "|---|---|---|---|---|---|"
+    )
+    rows = [head]
+    for name, label in _LABELS.items():
+        r = res.get(name)
+        if r is None:
+            continue
+        err = r.get("err_pos_m")
+        comp = r.get("compile_s")
+        wall, cpu = r["us_per_member"] / 1e3, r["cpu_us_per_member"] / 1e3
+        rows.append(
+            f"| {label.format(devices=res['devices'])} | {wall:.2g} ({cpu:.2g}) | "
+            f"{r['speedup_over_scipy_wall']:.3g} | "
+            f"{r['speedup_over_single_loop_wall']:.2g} | "
+            f"{'-' if err is None else f'{err * 1e3:.2g} mm'} | "
+            f"{'-' if comp is None else f'{comp:.0f} s'} |"
+        )
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

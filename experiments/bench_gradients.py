@@ -16,7 +16,10 @@ with a brake/turn schedule, Tsit5 rtol 1e-8, atol 1e-10, 601 saved points (as
    perturbed "measured" record) with respect to 20 parameters, against the forward
    simulation, beside a central-difference Jacobian.
 
-    python experiments/bench_gradients.py [--repeats 3]
+    python experiments/bench_gradients.py [--repeats 3] [--quick] [--write-docs]
+
+With `--write-docs` the table also replaces this benchmark's block of
+`docs/benchmarks.md`.
 """
 
 import argparse
@@ -30,6 +33,8 @@ _p.add_argument("--repeats", type=int, default=3)
 _p.add_argument(
     "--quick", action="store_true", help="only the default, discrete and interpolated"
 )
+_p.add_argument("--write-docs", action="store_true",
+                help="write the table into docs/benchmarks.md")  # fmt: skip
 ARGS = _p.parse_args()
 
 import diffrax  # noqa: E402
@@ -195,7 +200,42 @@ def report(res):
               + " ".join(f"{k}={v:.2g}" for k, v in agree.items()))  # fmt: skip
     os.makedirs(OUT, exist_ok=True)
     kj.atomic_write_text(os.path.join(OUT, "bench.json"), json.dumps(res, indent=2))
+    table = markdown_table(res)
+    kj.atomic_write_text(os.path.join(OUT, "table.md"), table + "\n")
     print(f"wrote {os.path.abspath(OUT)}")
+    if ARGS.write_docs:
+        from _bench_common import write_docs
+
+        flags = f"--repeats {ARGS.repeats}" + (" --quick" if ARGS.quick else "")
+        print(write_docs("bench_gradients", table,
+                         f"python experiments/bench_gradients.py {flags}"))  # fmt: skip
+
+
+def _agreement(r: dict) -> str:
+    if "max_rel_diff_to_default" in r and r["max_rel_diff_to_default"] == 0.0:
+        return "reference"
+    for key, text in (("max_rel_diff_to_default", "max rel. diff. to the default"),
+                      ("max_rel_diff_to_reverse", "max rel. diff. to reverse mode"),
+                      ("max_col_rel_diff_to_forward_mode",
+                       "max column rel. diff. to forward mode")):  # fmt: skip
+        if key in r:
+            return f"{text} {r[key]:.2g}"
+    return ""
+
+
+def markdown_table(res: dict) -> str:
+    """Every case with its CPU time, its ratio to the forward run and its agreement."""
+    rows = [
+        "| derivative | CPU time | x forward (CPU) | agreement |",
+        "|---|---|---|---|",
+    ]
+    for name, r in res.items():
+        if not isinstance(r, dict):
+            continue
+        label = name.replace("reverse_grad: ", "reverse mode, ").replace("_", " ")
+        ratio = r.get("ratio_to_forward_cpu", 1.0)
+        rows.append(f"| {label} | {r['cpu_s']:.3g} s | {ratio:.3g} | {_agreement(r)} |")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

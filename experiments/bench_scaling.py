@@ -12,6 +12,10 @@ size, the wall and CPU time per member (later calls) of:
 Writes `scaling.json`, `scaling.csv` and `scaling.png` (log-log per-member wall time).
 
     python experiments/bench_scaling.py [--max-members 100000] [--devices 2]
+        [--write-docs]
+
+With `--write-docs` the table also replaces this benchmark's block of
+`docs/benchmarks.md`.
 """
 
 import argparse
@@ -25,6 +29,8 @@ _p.add_argument("--max-members", type=int, default=100_000)
 _p.add_argument("--vmap-max", type=int, default=10_000)
 _p.add_argument("--devices", type=int, default=os.cpu_count() or 1)
 _p.add_argument("--repeats", type=int, default=3)
+_p.add_argument("--write-docs", action="store_true",
+                help="write the table into docs/benchmarks.md")  # fmt: skip
 ARGS = _p.parse_args()
 set_host_devices(ARGS.devices)
 
@@ -130,7 +136,31 @@ def save(rows):
                  f"{meta['devices']} host devices", fontsize=9)  # fmt: skip
     fig.tight_layout()
     kj.atomic_savefig(fig, os.path.join(OUT, "scaling.png"), dpi=120)
+    table = markdown_table(rows, names)
+    kj.atomic_write_text(os.path.join(OUT, "table.md"), table + "\n")
     print(f"wrote {os.path.abspath(OUT)}")
+    if ARGS.write_docs:
+        from _bench_common import write_docs
+
+        command = (f"python experiments/bench_scaling.py --max-members {ARGS.max_members}"
+                   f" --devices {ARGS.devices}")  # fmt: skip
+        print(write_docs("bench_scaling", table, command))
+
+
+_HEADS = {"lockstep_all_devices": "lock-step, all devices",
+          "lockstep_one_device": "lock-step, 1 device", "vmap_diffrax": "vmap diffrax",
+          "BASELINE_numba_dp5_loop": "numba loop (BASELINE)"}  # fmt: skip
+
+
+def markdown_table(rows: list, names: list) -> str:
+    """Per-member wall (CPU) microseconds by batch size, one column per method."""
+    out = ["| members | " + " | ".join(_HEADS.get(n, n) for n in names) + " |",
+           "|---" * (len(names) + 1) + "|"]  # fmt: skip
+    for r in rows:
+        cells = [f"{r[n]['us_per_member']:.0f} ({r[n]['cpu_us_per_member']:.0f})"
+                 if n in r else "-" for n in names]  # fmt: skip
+        out.append(f"| {r['members']} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

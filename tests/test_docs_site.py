@@ -65,6 +65,15 @@ def test_every_benchmark_script_has_one_table_on_the_benchmarks_page():
         assert "|---|" in block and "Machine:" in block and "Command:" in block, name
 
 
+def test_every_benchmark_script_can_write_its_table():
+    """Each `bench_*.py` takes `--write-docs` and writes its own block, so no table on
+    the benchmarks page is maintained by hand."""
+    for script in sorted((ROOT / "experiments").glob("bench_*.py")):
+        src = script.read_text(encoding="utf-8")
+        assert '"--write-docs"' in src, script.name
+        assert f'write_docs("{script.stem}"' in src, script.name
+
+
 def test_write_docs_replaces_only_its_block(tmp_path):
     bc = _bench_common()
     page = tmp_path / "benchmarks.md"
