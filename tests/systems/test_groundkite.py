@@ -92,9 +92,16 @@ def test_ground_kite_simulates_with_a_logged_reel_and_reads_the_load_cell_at_the
 
 
 def _static_equilibrium(case, n):
-    """Root of the kite's and the nodes' accelerations with every velocity zero."""
+    """Root of the kite's and the nodes' accelerations with every velocity zero.
+
+    The guess puts the kite (the tether's end at the bridle point O) at the tether's
+    static stretch for a 1 kN pull, `L0 (1 + 1000 N / EA)`, the nodes evenly on the
+    straight line: a cable carries no load while slack, and at zero strain its
+    tension and the tension's derivatives are zero, so a guess at the unstretched
+    length would give the solver no tether stiffness to work with."""
     s = case.system
-    L = float(s.links[0].tether.L0)
+    tether = s.links[0].tether
+    L = float(tether.L0) * (1.0 + 1000.0 / float(tether.EA))
     el, az = np.radians(70.0), np.radians(82.0)  # a guess: downwind, high
     u = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)])
     x = -u
