@@ -174,26 +174,46 @@ def _plot(path, t, out, ok, name):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pos = np.asarray(out["position_ned"])[ok]
-    fig, ax = plt.subplots(2, 2, figsize=(11, 8))
-    ax[0, 0].plot(pos[:, 1], pos[:, 0])
-    ax[0, 0].set(xlabel="east (m)", ylabel="north (m)", title="ground track")
-    ax[0, 0].axis("equal")
-    ax[0, 1].plot(t, np.asarray(out["altitude"])[ok])
-    ax[0, 1].set(xlabel="t (s)", ylabel="altitude (m)")
-    sa = np.degrees(np.asarray(out["seed_angles"])[ok])
-    ax[1, 0].plot(t, sa[:, 0], label="theta (swing)")
-    ax[1, 0].plot(t, sa[:, 1], label="gamma (lateral)")
-    ax[1, 0].set(xlabel="t (s)", ylabel="deg")
-    ax[1, 0].legend()
-    ax[1, 1].plot(t, np.asarray(out["airspeed"])[ok], label="airspeed")
-    ax[1, 1].plot(t, np.asarray(out["velocity_ned"])[ok, 2], label="sink rate")
-    ax[1, 1].set(xlabel="t (s)", ylabel="m/s")
-    ax[1, 1].legend()
-    fig.suptitle(name)
-    fig.tight_layout()
+    fig = _figure(t, out, ok, name)
     atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
+
+
+def _figure(t, out, ok, name):
+    """Ground track, altitude, swing angles, speeds and the controls of one
+    simulated canopy flight."""
+    import matplotlib.pyplot as plt
+
+    from .._figures import TIME_LABEL, controls_panel
+
+    pos = np.asarray(out["position_ned"])[ok]
+    fig = plt.figure(figsize=(11, 10))
+    gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 0.6))
+    ax = fig.add_subplot(gs[0, 0])
+    ax.plot(pos[:, 1], pos[:, 0])
+    ax.plot(pos[:1, 1], pos[:1, 0], "k^", label="start")
+    ax.set(xlabel="east (m)", ylabel="north (m)", title="ground track")
+    ax.axis("equal")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(gs[0, 1])
+    ax.plot(t, np.asarray(out["altitude"])[ok])
+    ax.set(xlabel=TIME_LABEL, ylabel="altitude h (m)", title="altitude")
+    ax = fig.add_subplot(gs[1, 0])
+    sa = np.degrees(np.asarray(out["seed_angles"])[ok])
+    ax.plot(t, sa[:, 0], label="theta: swing in the glide plane")
+    ax.plot(t, sa[:, 1], label="gamma: lateral swing")
+    ax.set(xlabel=TIME_LABEL, ylabel="swing angle (deg)", title="swing angles")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(gs[1, 1])
+    ax.plot(t, np.asarray(out["airspeed"])[ok], label="airspeed")
+    ax.plot(t, np.asarray(out["velocity_ned"])[ok, 2], label="sink rate (v_D)")
+    ax.set(xlabel=TIME_LABEL, ylabel="speed (m/s)", title="speeds")
+    ax.legend(fontsize=8)
+    controls_panel(fig.add_subplot(gs[2, :]), t, np.asarray(out["delta"])[ok],
+                   np.asarray(out["delta_delta"])[ok])  # fmt: skip
+    fig.suptitle(f"{name}: simulated flight")
+    fig.tight_layout()
+    return fig
 
 
 # The CLI dispatcher looks the handlers up by command name.

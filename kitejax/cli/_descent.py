@@ -83,17 +83,28 @@ def _plot(path, t, out, ok, name):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = _figure(t, out, ok, name)
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def _figure(t, out, ok, name):
+    """Altitude, sink rate and drag area of one simulated descent."""
+    import matplotlib.pyplot as plt
+
+    from .._figures import TIME_LABEL
+
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for a, key, label in zip(ax, ("altitude", "sink_rate", "drag_area"),
-                             ("height above ground (m)", "sink rate (m/s)",
+                             ("altitude above ground h (m)", "sink rate (m/s)",
                               "drag area C_D S (m^2)"), strict=True):  # fmt: skip
         a.plot(t, np.asarray(out[key])[ok])
         a.set_ylabel(label)
-    ax[-1].set_xlabel("t (s)")
-    fig.suptitle(name)
+        a.grid(alpha=0.3)
+    ax[-1].set_xlabel(TIME_LABEL)
+    fig.suptitle(f"{name}: simulated descent")
     fig.tight_layout()
-    atomic_savefig(fig, path)
-    plt.close(fig)
+    return fig
 
 
 simulate = simulate_command

@@ -712,7 +712,8 @@ def fit_command(args: argparse.Namespace) -> int:
             lambda s, r: _run_fit(s, [r], specs, table, args, ties, quiet, out),
         )
     print(format_table(result), flush=True)  # the result first, then the files
-    paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
+    paths = write_report(result, out, inputs=inputs, plots=not args.no_plot,
+                         validate_span=getattr(args, "validate", None))  # fmt: skip
     _drop_stale_best(out)
     if descent is not None:
         from ..identify._descent import write_descent_summary

@@ -53,36 +53,50 @@ def _plot(path, t, out, ok, name):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(11, 7))
-    ax = fig.add_subplot(2, 2, 1, projection="3d")
+    fig = _figure(t, out, ok, name)
+    atomic_savefig(fig, path)
+    plt.close(fig)
+
+
+def _figure(t, out, ok, name):
+    """Path and tether shapes in 3-D, tensions, airspeed and altitude, and the
+    controls (depower, steering, reel-out speed) of one simulated ground-kite flight."""
+    import matplotlib.pyplot as plt
+
+    from .._figures import TIME_LABEL, controls_panel
+
+    fig = plt.figure(figsize=(11, 10))
+    gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 0.7))
+    ax = fig.add_subplot(gs[0:2, 0], projection="3d")
     p = np.asarray(out["position_ned"])[ok]
     ax.plot(p[:, 1], p[:, 0], -p[:, 2], label="kite (bridle point)")
     nodes = np.asarray(out["tether.nodes_ned"])[ok] if "tether.nodes_ned" in out else None
     if nodes is not None:
         for k in np.linspace(0, len(t) - 1, 4).astype(int):
-            ax.plot(nodes[k, :, 1], nodes[k, :, 0], -nodes[k, :, 2], "k-", lw=0.6)
-    ax.set_xlabel("East (m)")
-    ax.set_ylabel("North (m)")
-    ax.set_zlabel("height (m)")
-    ax.legend()
-    ax = fig.add_subplot(2, 2, 2)
+            ax.plot(nodes[k, :, 1], nodes[k, :, 0], -nodes[k, :, 2], "k-", lw=0.6,
+                    label="tether (4 times)" if k == 0 else None)  # fmt: skip
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_zlabel("altitude h (m)")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(gs[0, 1])
     ax.plot(t, np.asarray(out["tether_force"])[ok], label="at the winch")
     ax.plot(t, np.asarray(out["tether_force_b"])[ok], "--", label="at the kite")
-    ax.set_xlabel("t (s)")
+    ax.set_xlabel(TIME_LABEL)
     ax.set_ylabel("tether tension (N)")
-    ax.legend()
-    ax = fig.add_subplot(2, 2, 3)
-    ax.plot(t, np.asarray(out["airspeed"])[ok], label="airspeed (m/s)")
-    ax.plot(t, -p[:, 2] / 10.0, label="height / 10 (m)")
-    ax.set_xlabel("t (s)")
-    ax.legend()
-    ax = fig.add_subplot(2, 2, 4)
-    ax.plot(t, np.asarray(out["delta"])[ok], label="depower delta")
-    ax.plot(t, np.asarray(out["delta_delta"])[ok], label="steering deltaDelta")
-    ax.plot(t, np.asarray(out["reel_speed"])[ok], label="reel-out speed (m/s)")
-    ax.set_xlabel("t (s)")
-    ax.legend()
-    fig.suptitle(name)
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(gs[1, 1])
+    ax.plot(t, np.asarray(out["airspeed"])[ok], color="C0")
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel("airspeed (m/s)", color="C0")
+    tw = ax.twinx()
+    tw.plot(t, -p[:, 2], color="C1")
+    tw.set_ylabel("altitude h (m)", color="C1")
+    controls_panel(fig.add_subplot(gs[2, :]), t, np.asarray(out["delta"])[ok],
+                   np.asarray(out["delta_delta"])[ok],
+                   reel_speed=np.asarray(out["reel_speed"])[ok],
+                   names=("delta: depower (symmetric)",
+                          "deltaDelta: steering (differential)"))  # fmt: skip
+    fig.suptitle(f"{name}: simulated flight")
     fig.tight_layout()
-    atomic_savefig(fig, path)
-    plt.close(fig)
+    return fig

@@ -10,7 +10,7 @@ system file (see `kitejax.config._montecarlo`). Writes to `DIR` (atomically):
   quantity, and the landing footprint (covariance ellipses, downrange / crossrange
   percentiles, miss distance);
 - `footprint.png` (systems with a ground): the landing points with their 1/2/3-sigma
-  ellipses; `histograms.png`: the quantities of interest.
+  ellipses, the CEP circle and the wind; `histograms.png`: the quantities of interest.
 
 A short table goes to stdout, the progress bar to stderr (`--quiet`: none).
 Exit code 0, or 2 for bad input (the message names the file, line and key).
@@ -67,12 +67,62 @@ def _ellipse_xy(center, e, n=200):
     return center[1] + ye, center[0] + xn  # plot east right, north up
 
 
-def plot_footprint(path: str, result: MonteCarloResult, summary: dict) -> None:
+def plot_footprint(
+    path: str, result: MonteCarloResult, summary: dict, wind: list | None = None
+) -> None:
+    """`footprint.png`: landing points, release, covariance ellipses, the CEP circle
+    and the wind (`wind`: `[(height m, W_north, W_east)]` of the system's wind, see
+    [`wind_arrows`][])."""
+    import matplotlib.pyplot as plt
+
+    fig = footprint_figure(result, summary, wind)
+    atomic_savefig(fig, path, dpi=130)
+    plt.close(fig)
+
+
+def _cep_circle(ax, summary: dict) -> None:
+    """The CEP (50 %) circle: about the mean landing point, radius the median miss
+    distance."""
+    fp = summary["footprint"]
+    miss = fp.get("miss_distance") or {}
+    ell = fp.get("ellipses")
+    if not miss.get("percentiles") or ell is None:
+        return
+    r = miss["percentiles"]["p50"]
+    c = ell["center"]
+    a = np.linspace(0.0, 2 * np.pi, 200)
+    ax.plot(c[1] + r * np.sin(a), c[0] + r * np.cos(a), "k--", lw=1.0,
+            label=f"CEP (50 % within) {r:.3g} m")  # fmt: skip
+
+
+def _wind_arrow(ax, wind: list | None) -> None:
+    """An arrow in the upper-left corner along the wind (the direction it blows to)
+    at the highest height given, with its from-direction and speed at each height."""
+    if not wind:
+        return
+    lines = []
+    for h, wn, we in wind:
+        speed = math.hypot(wn, we)
+        frm = math.degrees(math.atan2(-we, -wn)) % 360.0
+        lines.append(f"{speed:.1f} m/s from {frm:.0f} deg at {h:.0f} m")
+    h, wn, we = wind[-1]
+    speed = math.hypot(wn, we)
+    if speed > 0:
+        ue, un = we / speed, wn / speed
+        ax.annotate("", xy=(0.1, 0.9), xycoords="axes fraction",
+                    xytext=(-28 * ue, -28 * un), textcoords="offset points",
+                    arrowprops=dict(arrowstyle="-|>", color="C0", lw=2))  # fmt: skip
+    ax.text(0.02, 0.8, "wind: " + "\n".join(lines) if speed > 0 else "no wind",
+            transform=ax.transAxes, fontsize=7, va="top", color="C0")  # fmt: skip
+
+
+def footprint_figure(result: MonteCarloResult, summary: dict, wind: list | None = None):
+    """The landing footprint figure (see [`plot_footprint`][])."""
     import matplotlib.pyplot as plt
 
     q = result.quantities
     ok = result.usable("landing_x_N")
-    fig, ax = plt.subplots(figsize=(6.5, 6))
+    fig, ax = plt.subplots(figsize=(6.5, 6.5))
     ax.plot(q["landing_y_E"][ok], q["landing_x_N"][ok], ".", ms=3, alpha=0.5,
             label=f"landing points ({int(ok.sum())})")  # fmt: skip
     r = result.release_point
@@ -85,40 +135,70 @@ def plot_footprint(path: str, result: MonteCarloResult, summary: dict) -> None:
                     f"{100 * e['fraction_inside']:.1f} %, Gaussian "
                     f"{100 * e['probability']:.1f} %)")  # fmt: skip
         ax.plot([ell["center"][1]], [ell["center"][0]], "k+", ms=12, label="mean")
-    ax.set_xlabel("east y_E (m)")
-    ax.set_ylabel("north x_N (m)")
+    _cep_circle(ax, summary)
+    _wind_arrow(ax, wind)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="lower right")
     failed = summary["failed"]
     ax.set_title(f"landing footprint: {summary['members']} members, {failed} failed, "
                  f"{summary.get('not_landed', 0)} not landed", fontsize=9)  # fmt: skip
     fig.tight_layout()
-    atomic_savefig(fig, path, dpi=130)
-    plt.close(fig)
+    return fig
+
+
+def wind_arrows(case) -> list | None:
+    """`[(height, W_north, W_east)]` of the case's wind near the ground (10 m) and at
+    the start height, for the footprint figure; None without a wind."""
+    wind = getattr(case.system, "wind", None)
+    if wind is None or type(wind).__name__ == "NoWind":
+        return None
+    heights = [10.0]
+    try:
+        h0 = float(case.system.outputs(0.0, case.y0, case.controls)["altitude"])
+        if math.isfinite(h0) and h0 > 10.0:
+            heights.append(h0)
+    except (KeyError, TypeError, ValueError):
+        pass
+    return [(h, *map(float, np.asarray(wind.velocity(h))[:2])) for h in heights]
 
 
 def plot_histograms(path: str, result: MonteCarloResult) -> None:
     import matplotlib.pyplot as plt
 
+    fig = histograms_figure(result)
+    atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def histograms_figure(result: MonteCarloResult, dimensional: bool = True):
+    """One histogram per quantity of interest, with its median and 5 / 95 %."""
+    import matplotlib.pyplot as plt
+
+    from .._figures import quantity_label
+
     names = list(result.quantities)
-    cols = 3
+    cols = min(3, len(names))
     rows = -(-len(names) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.8 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.7 * cols, 2.9 * rows), squeeze=False)
     for ax, k in zip(axes.ravel(), names, strict=False):
         x = result.quantities[k][result.usable(k)]
         if x.size:
             ax.hist(x, bins=max(10, min(60, int(np.sqrt(x.size)))), color="C0")
             for p, ls in ((5, ":"), (50, "--"), (95, ":")):
                 ax.axvline(np.percentile(x, p), color="k", ls=ls, lw=0.8)
-        ax.set_title(f"{k} (n = {x.size})", fontsize=9)
+        label = quantity_label(k, dimensional)
+        ax.set_title(f"{label.rsplit(' (', 1)[0]} (n = {x.size})", fontsize=9)
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_ylabel("members (count)", fontsize=8)
         ax.tick_params(labelsize=8)
     for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     fig.suptitle("quantities of interest (dashed: median, dotted: 5 / 95 %)", fontsize=10)
     fig.tight_layout()
-    atomic_savefig(fig, path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def _print_table(summary: dict) -> None:
@@ -169,7 +249,7 @@ def montecarlo_command(args) -> int:
                       json.dumps(summary, indent=2, allow_nan=False) + "\n")  # fmt: skip
     if not args.no_plot:
         if summary.get("footprint", {}).get("points", 0) > 0:
-            plot_footprint(files["footprint.png"], res, summary)
+            plot_footprint(files["footprint.png"], res, summary, wind_arrows(case))
         plot_histograms(files["histograms.png"], res)
     print(f"wrote {out}")
     return 0

@@ -165,17 +165,27 @@ def _history_plot(system, doc, outs, theta_lin, png_path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = _history_figure(system, doc, outs, theta_lin)
+    atomic_savefig(fig, png_path, dpi=120)
+    plt.close(fig)
+
+
+def _history_figure(system, doc, outs, theta_lin):
+    """alpha + beta (nonlinear and the linear closed form) and alpha, beta against the
+    dimensionless time tau (and t in seconds on top for a dimensional system)."""
+    import matplotlib.pyplot as plt
+
     tau = outs["tau"]
     ts_unit = float(system.time_scale())
     fig, ax = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     ax[0].plot(tau, np.degrees(outs["alpha_plus_beta"]), label="nonlinear (eqs 22-24)")
     ax[0].plot(tau, np.degrees(theta_lin), "--", label="linear closed form (eqs 47-52)")
-    ax[0].set_ylabel("alpha + beta (deg)")
+    ax[0].set_ylabel("alpha + beta: axis from vertical (deg)", fontsize=9)
     ax[0].legend()
     ax[0].grid(True, alpha=0.3)
-    ax[1].plot(tau, np.degrees(outs["alpha"]), label="alpha")
-    ax[1].plot(tau, np.degrees(outs["beta"]), label="beta")
-    ax[1].set_xlabel("tau = v0 t / r")
+    ax[1].plot(tau, np.degrees(outs["alpha"]), label="alpha: velocity from the axis")
+    ax[1].plot(tau, np.degrees(outs["beta"]), label="beta: velocity from the vertical")
+    ax[1].set_xlabel("dimensionless time tau = v0 t / r (-)")
     ax[1].set_ylabel("angle (deg)")
     ax[1].legend()
     ax[1].grid(True, alpha=0.3)
@@ -183,11 +193,10 @@ def _history_plot(system, doc, outs, theta_lin, png_path) -> None:
         top = ax[0].secondary_xaxis(
             "top", functions=(lambda x: x * ts_unit, lambda x: x / ts_unit)
         )
-        top.set_xlabel("t (s)")
+        top.set_xlabel("time t (s)")
     fig.suptitle(f"planar parachute-load system: {os.path.basename(doc.path)}")
     fig.tight_layout()
-    atomic_savefig(fig, png_path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def simulate(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:

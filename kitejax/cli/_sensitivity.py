@@ -23,6 +23,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._figures import quantity_label
 from ..analysis._sampling import Uniform, Variable
 from ..analysis._sensitivity import local_sensitivities, tornado
 from ..analysis._sobol import sobol_montecarlo
@@ -87,6 +88,9 @@ def _sobol_block(cfg, case, n, seed, progress) -> dict:
             "indices": clean}  # fmt: skip
 
 
+CATEGORY_INPUT = "input (varied over its range)"
+
+
 def _grid(n):
     cols = min(3, n)
     return -(-n // cols), cols
@@ -95,75 +99,110 @@ def _grid(n):
 def plot_tornado(path, cfg, tor: dict, local: dict | None) -> None:
     import matplotlib.pyplot as plt
 
+    fig = tornado_figure(cfg, tor, local)
+    atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def _as_array(values) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str) -> None:
+    """One quantity's swings: bars from the nominal value to the value at each input's
+    low and high end, longest on top; the local derivative's linear prediction as
+    markers."""
+    nom = tor["nominal"][q]
+    nom = np.nan if nom is None else nom
+    lo = _as_array(tor["at_low"][q].values())
+    hi = _as_array(tor["at_high"][q].values())
+    order = np.argsort(-np.nan_to_num(np.abs(hi - lo)))
+    y = np.arange(len(cfg.names))
+    for yy, j in zip(y, order, strict=True):
+        ax.barh(yy, lo[j] - nom, left=nom, color="C0", alpha=0.8,
+                label="input at its low end" if yy == 0 else None)  # fmt: skip
+        ax.barh(yy, hi[j] - nom, left=nom, color="C3", alpha=0.8,
+                label="input at its high end" if yy == 0 else None)  # fmt: skip
+        s = None if local is None else local["scaled_by_half_range"][q][cfg.names[j]]
+        if s is not None:
+            ax.plot([nom - s, nom + s], [yy, yy], "k|", ms=10,
+                    label="linear (local derivative)" if yy == 0 else None)  # fmt: skip
+    ax.axvline(nom, color="k", lw=0.8, label="nominal")
+    ticks = [f"{cfg.names[j]}\n[{cfg.lows[j]:.3g}, {cfg.highs[j]:.3g}]" for j in order]
+    ax.set_yticks(y, ticks, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel(quantity_label(q), fontsize=8)
+    ax.set_ylabel(CATEGORY_INPUT, fontsize=8)
+    ax.set_title(quantity_label(q).rsplit(" (", 1)[0], fontsize=9)
+    ax.tick_params(axis="x", labelsize=8)
+
+
+def tornado_figure(cfg, tor: dict, local: dict | None):
+    """Per quantity, the one-at-a-time swings (see [`plot_tornado`][])."""
+    import matplotlib.pyplot as plt
+
     rows, cols = _grid(len(cfg.quantities))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 0.5 * len(cfg.names) * rows
-                             + 1.6 * rows), squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 0.6 * len(cfg.names) * rows
+                             + 1.8 * rows), squeeze=False)  # fmt: skip
     for ax, q in zip(axes.ravel(), cfg.quantities, strict=False):
-        nom = tor["nominal"][q]
-        lo = np.array([np.nan if v is None else v for v in tor["at_low"][q].values()])
-        hi = np.array([np.nan if v is None else v for v in tor["at_high"][q].values()])
-        nom = np.nan if nom is None else nom
-        order = np.argsort(-np.nan_to_num(np.abs(hi - lo)))
-        y = np.arange(len(cfg.names))
-        for yy, j in zip(y, order, strict=True):
-            ax.barh(yy, lo[j] - nom, left=nom, color="C0", alpha=0.8,
-                    label="at low" if yy == 0 else None)  # fmt: skip
-            ax.barh(yy, hi[j] - nom, left=nom, color="C3", alpha=0.8,
-                    label="at high" if yy == 0 else None)  # fmt: skip
-            if local is not None:
-                s = local["scaled_by_half_range"][q][cfg.names[j]]
-                if s is not None:
-                    ax.plot(
-                        [nom - s, nom + s],
-                        [yy, yy],
-                        "k|",
-                        ms=10,
-                        label="linear (local derivative)" if yy == 0 else None,
-                    )
-        ax.axvline(nom, color="k", lw=0.8)
-        ax.set_yticks(y, [cfg.names[j] for j in order], fontsize=8)
-        ax.invert_yaxis()
-        ax.set_title(q, fontsize=9)
-        ax.tick_params(axis="x", labelsize=8)
+        _tornado_panel(ax, cfg, tor, local, q)
     for ax in axes.ravel()[len(cfg.quantities) :]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=7)
-    fig.suptitle("one-at-a-time swings over each range (others nominal)", fontsize=10)
+    fig.suptitle("one-at-a-time swings over each input's range [low, high] (others "
+                 "nominal)", fontsize=10)  # fmt: skip
     fig.tight_layout()
-    atomic_savefig(fig, path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def plot_sobol(path, cfg, sob: dict) -> None:
     import matplotlib.pyplot as plt
 
-    rows, cols = _grid(len(cfg.quantities))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows), squeeze=False)
+    fig = sobol_figure(cfg, sob)
+    atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def _sobol_panel(ax, cfg, e: dict, q: str) -> None:
+    """One quantity's first-order and total indices with their 95 % intervals; the y
+    axis spans [0, 1] and every interval, whatever lies outside [0, 1]."""
     x = np.arange(len(cfg.names))
+
+    def col(key):
+        return _as_array(e[n][key] for n in cfg.names)
+
+    s1, c1, st, ct = col("S1"), col("S1_conf"), col("ST"), col("ST_conf")
+    ax.bar(x - 0.2, s1, 0.4, yerr=c1, label="first order S1", color="C0", capsize=2)
+    ax.bar(x + 0.2, st, 0.4, yerr=ct, label="total ST", color="C1", capsize=2)
+    ax.set_xticks(x, cfg.names, rotation=35, ha="right", fontsize=7)
+    ends = np.concatenate([s1 - c1, s1 + c1, st - ct, st + ct, [0.0, 1.0]])
+    ends = ends[np.isfinite(ends)]
+    pad = 0.05 * (ends.max() - ends.min())
+    ax.set_ylim(ends.min() - pad, ends.max() + pad)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.axhline(1, color="0.5", lw=0.6, ls=":")
+    ax.set_xlabel(CATEGORY_INPUT, fontsize=8)
+    ax.set_ylabel("Sobol index (-)", fontsize=8)
+    ax.set_title(quantity_label(q), fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def sobol_figure(cfg, sob: dict):
+    """Per quantity, S1 and ST with their intervals (see [`plot_sobol`][])."""
+    import matplotlib.pyplot as plt
+
+    rows, cols = _grid(len(cfg.quantities))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
     for ax, q in zip(axes.ravel(), cfg.quantities, strict=False):
-        e = sob["indices"][q]
-
-        def col(key, e=e):
-            return np.array([np.nan if e[n][key] is None else e[n][key]
-                             for n in cfg.names])  # fmt: skip
-
-        ax.bar(x - 0.2, col("S1"), 0.4, yerr=col("S1_conf"), label="first order S1",
-               color="C0", capsize=2)  # fmt: skip
-        ax.bar(x + 0.2, col("ST"), 0.4, yerr=col("ST_conf"), label="total ST",
-               color="C1", capsize=2)  # fmt: skip
-        ax.set_xticks(x, cfg.names, rotation=35, ha="right", fontsize=7)
-        ax.set_ylim(-0.05, 1.05)
-        ax.axhline(0, color="k", lw=0.6)
-        ax.set_title(q, fontsize=9)
-        ax.grid(axis="y", alpha=0.3)
+        _sobol_panel(ax, cfg, sob["indices"][q], q)
     for ax in axes.ravel()[len(cfg.quantities) :]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=7)
-    fig.suptitle(f"Sobol indices ({sob['rows_used']} base rows, {sob['runs']} runs; "
-                 "bars: 95 % bootstrap)", fontsize=10)  # fmt: skip
+    fig.suptitle(f"Sobol indices of each quantity ({sob['rows_used']} base rows, "
+                 f"{sob['runs']} runs; error bars: 95 % bootstrap intervals)",
+                 fontsize=10)  # fmt: skip
     fig.tight_layout()
-    atomic_savefig(fig, path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
 def sensitivity_command(args) -> int:

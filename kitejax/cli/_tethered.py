@@ -65,39 +65,54 @@ def _plot(path, t, out, ok, system, name):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    p2, lp = system.bodies[1].prefix, system.links[0].prefix
-    fig = plt.figure(figsize=(11, 7))
-    ax = fig.add_subplot(2, 2, 1, projection="3d")
-    for key, label in (("position_ned", "main koush"), (p2 + "position_ned", p2[:-1])):
-        p = np.asarray(out[key])[ok]
-        ax.plot(p[:, 1], p[:, 0], -p[:, 2], label=label)
-    ax.set_xlabel("East (m)")
-    ax.set_ylabel("North (m)")
-    ax.set_zlabel("height (m)")
-    ax.legend()
-    ax = fig.add_subplot(2, 2, 2)
-    ax.plot(t, np.asarray(out[lp + "tension_a"])[ok], label="at the main koush")
-    ax.plot(
-        t, np.asarray(out[lp + "tension_b"])[ok], "--", label=f"at the {p2[:-1]} koush"
-    )
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("tension (N)")
-    ax.legend()
-    for i, (key, title) in enumerate(
-        (("seed_angles", "main"), (p2 + "seed_angles", p2[:-1]))
-    ):
-        ax = fig.add_subplot(2, 2, 3 + i)
-        a = np.degrees(np.asarray(out[key])[ok])
-        for j, n in enumerate(("theta", "gamma", "phi")):
-            ax.plot(t, a[:, j], label=n)
-        ax.set_title(f"{title}: seed angles")
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel("deg")
-        ax.legend()
-    fig.suptitle(name)
-    fig.tight_layout()
+    fig = _figure(t, out, ok, system, name)
     atomic_savefig(fig, path)
     plt.close(fig)
+
+
+_SEED_NAMES = ("theta: swing", "gamma: lateral swing", "phi: heading")
+
+
+def _figure(t, out, ok, system, name):
+    """Path in 3-D, tether tensions, seed angles of both bodies and the controls of
+    one simulated tethered flight."""
+    import matplotlib.pyplot as plt
+
+    from .._figures import TIME_LABEL, body_name, controls_panel
+
+    p2, lp = system.bodies[1].prefix, system.links[0].prefix
+    b1, b2 = body_name(""), body_name(p2)
+    fig = plt.figure(figsize=(11, 10))
+    gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 0.6))
+    ax = fig.add_subplot(gs[0, 0], projection="3d")
+    for key, label in (("position_ned", b1), (p2 + "position_ned", b2)):
+        p = np.asarray(out[key])[ok]
+        ax.plot(p[:, 1], p[:, 0], -p[:, 2], label=f"{label} (koush)")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_zlabel("altitude h (m)")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(gs[0, 1])
+    ax.plot(t, np.asarray(out[lp + "tension_a"])[ok], label=f"at the {b1}")
+    ax.plot(t, np.asarray(out[lp + "tension_b"])[ok], "--", label=f"at the {b2}")
+    ax.set_xlabel(TIME_LABEL)
+    ax.set_ylabel("tether tension (N)")
+    ax.set_title("tether tension at both ends", fontsize=9)
+    ax.legend(fontsize=8)
+    for i, (key, title) in enumerate((("seed_angles", b1), (p2 + "seed_angles", b2))):
+        ax = fig.add_subplot(gs[1, i])
+        a = np.degrees(np.asarray(out[key])[ok])
+        for j, n in enumerate(_SEED_NAMES):
+            ax.plot(t, a[:, j], label=n)
+        ax.set_title(f"{title}: attitude angles", fontsize=9)
+        ax.set_xlabel(TIME_LABEL)
+        ax.set_ylabel("angle (deg)")
+        ax.legend(fontsize=8)
+    controls_panel(fig.add_subplot(gs[2, :]), t, np.asarray(out["delta"])[ok],
+                   np.asarray(out["delta_delta"])[ok])  # fmt: skip
+    fig.suptitle(f"{name}: simulated flight")
+    fig.tight_layout()
+    return fig
 
 
 simulate = simulate_command

@@ -913,14 +913,59 @@ def write_descent_summary(
     return paths
 
 
+def _drag_area_note(result, p) -> str:
+    """`"drogue: C_D S = 0.47 +- 0.01 m^2"`: a phase's fitted drag area (with its
+    standard error when it was fitted)."""
+    name, u = f"{p.name}.CdS", result.uncertainty
+    std = ""
+    if name in result.names and u is not None:
+        std = f" +- {float(u.std_coloured[result.names.index(name)]):.2g}"
+    elif name not in result.names:
+        std = " (held)"
+    return f"{p.name}: C_D S = {float(p.CdS):.3g}{std} m^2"
+
+
+def _descent_xlim(series, t0: float, t1: float) -> tuple[float, float]:
+    """Time axis from the launch (t = 0) or the log's first sample, whichever is
+    later, or the fit's start if that is earlier, to the end of the fit."""
+    lo = min(t0, 0.0)
+    if series is not None and series[0].size:
+        lo = max(lo, float(series[0][0]))
+    lo = min(lo, t0)
+    pad = 0.02 * (t1 - lo)
+    return lo - pad, t1 + pad
+
+
+def _annotate_phases(ax, result, info, t1: float) -> None:
+    """Per phase: the change time, the span left out, and the fitted drag area
+    written over its phase."""
+    phases = list(result.system.phases)
+    starts = [info["changes"][p.name] for p in phases]
+    for i, p in enumerate(phases):
+        c = starts[i]
+        lo, hi = info["windows"][p.name]
+        for a in ax:
+            a.axvline(c, color="k", lw=0.6, ls="--")
+            if hi > lo:
+                a.axvspan(lo, hi, color="r", alpha=0.12, lw=0,
+                          label="left out" if i == 0 else None)  # fmt: skip
+        end = starts[i + 1] if i + 1 < len(phases) else t1
+        box = dict(boxstyle="round", fc="w", ec="0.7")
+        ax[2].annotate(_drag_area_note(result, p), (0.5 * (c + end), float(p.CdS)),
+                       textcoords="offset points", xytext=(0, 6), ha="center",
+                       fontsize=8, bbox=box)  # fmt: skip
+
+
 def descent_figure(result, record: FitRecord, info: dict):
     """Altitude and sink rate against time: the log, the fitted model, the phase
-    changes and the exclusion windows; the drag area of the model."""
+    changes and the spans left out after each; the model's drag area with the fitted
+    value of each phase written on it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from .._figures import TIME_LABEL, record_title
     from ..analysis._simulate import simulate
 
     system = result.system
@@ -942,24 +987,19 @@ def descent_figure(result, record: FitRecord, info: dict):
                    ".", ms=2, color="0.5", label="log (3 s difference)")  # fmt: skip
     ax[0].plot(t, np.asarray(out["altitude"]), "C0", label="fitted model")
     ax[1].plot(t, np.asarray(out["sink_rate"]), "C0", label="fitted model")
-    ax[2].plot(t, np.asarray(out["drag_area"]), "C1")
-    for p in system.phases:
-        c = info["changes"][p.name]
-        lo, hi = info["windows"][p.name]
-        for a in ax:
-            a.axvline(c, color="k", lw=0.6, ls="--")
-            if hi > lo:
-                a.axvspan(lo, hi, color="r", alpha=0.12)
-        ax[2].annotate(p.name, (c, float(p.CdS)), textcoords="offset points",
-                       xytext=(4, -12))  # fmt: skip
-    ax[0].set_ylabel("height above ground (m)")
+    ax[2].plot(t, np.asarray(out["drag_area"]), "C1", label="fitted model")
+    _annotate_phases(ax, result, info, t1)
+    ax[0].set_ylabel("altitude above ground h (m)")
     ax[1].set_ylabel("sink rate (m/s)")
     ax[1].set_ylim(0, 1.3 * float(np.nanmax(np.asarray(out["sink_rate"]))))
     ax[2].set_ylabel("drag area C_D S (m^2)")
     ax[2].set_yscale("log")
-    ax[2].set_xlabel("t (s)")
-    for a in ax[:2]:
-        a.legend(loc="upper right")
-    fig.suptitle("point-mass descent fit (red: left out after each phase change)")
+    ax[2].set_xlabel(TIME_LABEL)
+    ax[2].set_xlim(*_descent_xlim(series, t0, t1))
+    for a in ax:
+        a.legend(loc="upper right", fontsize=8)
+        a.grid(alpha=0.3)
+    fig.suptitle(f"{record_title(record.log.source, 0)}: point-mass descent fit "
+                 "(dashed: phase changes; red: left out after each)")  # fmt: skip
     fig.tight_layout()
     return fig

@@ -25,6 +25,15 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._figures import (
+    TIME_LABEL,
+    UNITLESS,
+    axis_label,
+    channel_display,
+    controls_panel,
+    record_title,
+    shade_span,
+)
 from ._adequacy import adequacy, format_adequacy
 from ._fitted import fitted_values
 from ._uncertainty import autocorrelation
@@ -296,9 +305,10 @@ def format_table(result) -> str:
 
 
 def _series(result, k):
-    """(label, t, z, y, e, unit, e_white) per channel component of record k; `e_white`
-    is the residual as the fit weighs it (whitened where the channel states a
-    Gauss-Markov noise part), or None."""
+    """(title, ylabel, t, z, y, e, e_white) per channel component of record k, in the
+    units shown (radians in degrees, position down as altitude); `e_white` is the
+    residual as the fit weighs it (whitened where the channel states a Gauss-Markov
+    noise part), or None (it is unitless)."""
     out = []
     rec = result.records[k]
     wr = result.extra.get("weighted_residual")
@@ -314,17 +324,11 @@ def _series(result, k):
                 ch.valid, np.asarray(wr)[off : off + N * d].reshape(N, d), np.nan
             )
         for j in range(ch.dim):
+            title, ylab, f = channel_display(c, ch.kind, ch.components[j], ch.units[j])
             out.append(
-                (
-                    f"{c}.{ch.components[j]}",
-                    ch.t,
-                    ch.values[:, j],
-                    y[:, j],
-                    e[:, j],
-                    ch.units[j],
-                    None if ew is None else ew[:, j],
-                )
-            )
+                (title, ylab, ch.t, f * ch.values[:, j], f * y[:, j], f * e[:, j],
+                 None if ew is None else ew[:, j])
+            )  # fmt: skip
     return out
 
 
@@ -334,13 +338,64 @@ def _grid(n):
     return rows, cols
 
 
-def _figure_series(result, k, what: str):
+def _record_controls(rec):
+    """(t, delta, deltaDelta) of a record's logged controls (a `control` channel of
+    its log, else its control schedule), or None when it has none."""
+    for ch in rec.log:
+        if ch.kind == "control":
+            return ch.t, ch.values[:, 0], ch.values[:, 1]
+    ctl = rec.controls
+    if ctl is None or type(ctl).__name__ == "NoControl":
+        return None
+    import jax
+
+    t = np.linspace(*rec.log.span(), 400)
+    u = np.asarray(jax.vmap(ctl)(t))
+    return t, u[:, 0], u[:, 1]
+
+
+def _autocorr_panel(ax, t, e, ew, title):
+    """Normalised autocorrelation of one residual series with its white-noise band."""
+    if ew is not None:  # GLS channel: the whitened residual is the white one
+        e = ew
+        title = title + " (whitened)"
+    ok = np.isfinite(e)
+    ee = np.where(ok, e, 0.0)
+    n = int(ok.sum())
+    maxlag = max(2, min(len(ee) - 1, len(ee) // 5))
+    ac = autocorrelation(ee, maxlag)
+    ac = ac / ac[0] if ac[0] > 0 else ac
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    ax.plot(np.arange(maxlag + 1) * dt, ac, "-", lw=1.0, color="C2")
+    band = 2.0 / math.sqrt(max(n, 1))
+    ax.axhspan(-band, band, color="0.85")
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xlabel(axis_label("lag", "s"), fontsize=7)
+    ax.set_ylabel(axis_label("autocorrelation", UNITLESS), fontsize=7)
+    return title
+
+
+_SERIES_TITLES = dict(
+    fit="measured vs simulated",
+    residuals="residuals (measured - simulated)",
+    autocorr="residual autocorrelation (grey: white-noise 95% band)",
+)
+
+
+def _figure_series(result, k, what: str, span=None):
+    """One record's channels: measured vs simulated (`what="fit"`), residuals or
+    residual autocorrelation, one panel per component; the held-out `span` shaded;
+    a controls panel under the time series when the record has logged controls."""
     import matplotlib.pyplot as plt
 
     ser = _series(result, k)
     rows, cols = _grid(len(ser))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.3 * rows), squeeze=False)
-    for ax, (label, t, z, y, e, unit, ew) in zip(axes.flat, ser, strict=False):
+    ctl = None if what == "autocorr" else _record_controls(result.records[k])
+    extra = 0 if ctl is None else 1
+    fig = plt.figure(figsize=(4.2 * cols, 2.4 * (rows + extra) + 0.3))
+    gs = fig.add_gridspec(rows + extra, cols)
+    axes = [fig.add_subplot(gs[i // cols, i % cols]) for i in range(len(ser))]
+    for ax, (title, ylab, t, z, y, e, ew) in zip(axes, ser, strict=True):
         if what == "fit":
             ax.plot(t, z, ".", ms=1.5, color="0.55", label="measured")
             ax.plot(t, y, "-", lw=1.0, color="C0", label="simulated")
@@ -348,36 +403,21 @@ def _figure_series(result, k, what: str):
             ax.plot(t, e, ".", ms=1.5, color="C3")
             ax.axhline(0.0, color="k", lw=0.6)
         else:
-            if ew is not None:  # GLS channel: the whitened residual is the white one
-                e = ew
-                label = label + " (whitened)"
-            ok = np.isfinite(e)
-            ee = np.where(ok, e, 0.0)
-            n = int(ok.sum())
-            maxlag = max(2, min(len(ee) - 1, len(ee) // 5))
-            ac = autocorrelation(ee, maxlag)
-            ac = ac / ac[0] if ac[0] > 0 else ac
-            dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-            lags = np.arange(maxlag + 1) * dt
-            ax.plot(lags, ac, "-", lw=1.0, color="C2")
-            band = 2.0 / math.sqrt(max(n, 1))
-            ax.axhspan(-band, band, color="0.85")
-            ax.axhline(0.0, color="k", lw=0.6)
-            ax.set_xlabel("lag (s)")
-        ax.set_title(label + ("" if what == "autocorr" else f" ({unit})"), fontsize=8)
-        ax.tick_params(labelsize=7)
+            title = _autocorr_panel(ax, t, e, ew, title)
         if what != "autocorr":
-            ax.set_xlabel("t (s)", fontsize=7)
-    for ax in list(axes.flat)[len(ser) :]:
-        ax.set_visible(False)
+            shade_span(ax, span)
+            ax.set_xlabel(TIME_LABEL, fontsize=7)
+            ax.set_ylabel(ylab, fontsize=7)
+        ax.set_title(title, fontsize=8)
+        ax.tick_params(labelsize=7)
+    if ctl is not None:
+        cax = fig.add_subplot(gs[rows, :])
+        controls_panel(cax, *ctl)
+        shade_span(cax, span, label=None)
     if what == "fit":
-        axes.flat[0].legend(fontsize=7)
-    titles = dict(
-        fit="measured vs simulated",
-        residuals="residuals (measured - simulated)",
-        autocorr="residual autocorrelation (grey: white-noise 95% band)",
-    )
-    fig.suptitle(f"record {k}: {titles[what]}", fontsize=10)
+        axes[0].legend(fontsize=7)
+    name = record_title(result.records[k].log.source, k, len(result.records))
+    fig.suptitle(f"{name}: {_SERIES_TITLES[what]}", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -392,21 +432,21 @@ def _figure_correlation(result):
     im = ax.imshow(u.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
     ax.set_xticks(range(m), u.names, rotation=90, fontsize=7)
     ax.set_yticks(range(m), u.names, fontsize=7)
+    ax.set_xlabel("parameter")
+    ax.set_ylabel("parameter")
     if m <= 25:
         for i in range(m):
             for j in range(m):
                 r = u.correlation[i, j]
-                ax.text(
-                    j,
-                    i,
-                    f"{r:.2f}",
-                    ha="center",
-                    va="center",
-                    fontsize=5,
-                    color="k" if abs(r) < 0.9 or i == j else "yellow",
-                )
-    fig.colorbar(im, ax=ax, fraction=0.046)
-    ax.set_title("parameter correlation (|r| > 0.9 in yellow)", fontsize=9)
+                strong = abs(r) > 0.9 and i != j
+                ax.text(j, i, f"{r:.2f}", ha="center", va="center", fontsize=5,
+                        color="w" if strong else "k",
+                        fontweight="bold" if strong else "normal")  # fmt: skip
+    cb = fig.colorbar(im, ax=ax, fraction=0.046)
+    cb.set_label(axis_label("correlation r", UNITLESS))
+    ax.set_title(
+        "parameter correlation (red +1, blue -1; |r| > 0.9 in bold white)", fontsize=9
+    )
     fig.tight_layout()
     return fig
 
@@ -417,6 +457,7 @@ def write_report(
     *,
     inputs: dict | None = None,
     plots: bool = True,
+    validate_span: tuple[float, float] | None = None,
 ) -> dict[str, str]:
     """Write `fit.json` (and the figures) into `out_dir`.
 
@@ -427,6 +468,8 @@ def write_report(
     - `inputs`: mapping label -> input path (recorded in fit.json, and never
       overwritten).
     - `plots`: write the PNG figures.
+    - `validate_span`: `(t0, t1)` of a span held out of the fit (`--validate`),
+      shaded on the figures.
 
     **Returns:** mapping label -> path of every file written.
     """
@@ -449,7 +492,7 @@ def write_report(
         for k in range(len(result.records)):
             sfx = "" if len(result.records) == 1 else f"_record{k}"
             for what in ("fit", "residuals", "autocorr"):
-                fig = _figure_series(result, k, what)
+                fig = _figure_series(result, k, what, validate_span)
                 atomic_savefig(fig, paths[f"{what}{sfx}"], dpi=110)
                 plt.close(fig)
         if result.uncertainty is not None:

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._figures import TIME_LABEL, channel_display, record_title, shade_span
 from ..analysis._simulate import simulate
 from ..logs._flightlog import FlightLog
 from ..systems._base import AbstractSystem
@@ -552,34 +553,36 @@ def format_recovery(rows: Sequence[dict]) -> str:
 
 
 def _figure(val: Validation):
+    """Measured vs predicted per channel component on the held-out span (shaded),
+    simulated from `val.t_start`."""
     import matplotlib.pyplot as plt
 
     series = []
     for name, p in val.predictions.items():
         ch = val.log[name]
         for j in range(ch.dim):
-            series.append(
-                (
-                    f"{name}.{ch.components[j]} ({ch.units[j]})",
-                    ch.t,
-                    ch.values[:, j],
-                    p[:, j],
-                )
-            )
+            title, ylab, f = channel_display(name, ch.kind, ch.components[j],
+                                             ch.units[j])  # fmt: skip
+            series.append((title, ylab, ch.t, f * ch.values[:, j], f * p[:, j]))
     rows, cols = _grid(len(series))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.3 * rows), squeeze=False)
-    for ax, (label, t, z, y) in zip(axes.flat, series, strict=False):
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.4 * rows), squeeze=False)
+    for ax, (title, ylab, t, z, y) in zip(axes.flat, series, strict=False):
+        shade_span(ax, val.span)
         ax.plot(t, z, ".", ms=1.5, color="0.55", label="measured")
         ax.plot(t, y, "-", lw=1.0, color="C1", label="predicted")
-        ax.set_title(label, fontsize=8)
+        ax.set_xlim(min(val.t_start, val.span[0]), val.span[1])
+        ax.set_title(title, fontsize=8)
         ax.tick_params(labelsize=7)
-        ax.set_xlabel("t (s)", fontsize=7)
+        ax.set_xlabel(TIME_LABEL, fontsize=7)
+        ax.set_ylabel(ylab, fontsize=7)
     for ax in list(axes.flat)[len(series) :]:
         ax.set_visible(False)
     axes.flat[0].legend(fontsize=7)
+    name = record_title(val.log.source, 0)
     fig.suptitle(
-        f"validation: measured vs predicted on [{val.span[0]:g}, {val.span[1]:g}] s "
-        f"(simulated from t = {val.t_start:g} s)",
+        f"{name}: validation, measured vs predicted on the held-out span "
+        f"[{val.span[0]:g}, {val.span[1]:g}] s (shaded; simulated from t = "
+        f"{val.t_start:g} s)",
         fontsize=10,
     )
     fig.tight_layout()
