@@ -78,8 +78,11 @@ def check_labels(fig):
                 continue
             if not lab and which == "x" and ax.get_shared_x_axes().get_siblings(ax):
                 # a twin axes: its x axis is its parent's
-                assert any(s.get_xlabel() for s in fig.axes if s is not ax
-                           and s.bbox.bounds == ax.bbox.bounds)  # fmt: skip
+                assert any(
+                    s.get_xlabel()
+                    for s in fig.axes
+                    if s is not ax and s.bbox.bounds == ax.bbox.bounds
+                )
                 continue
             assert _unit_ok(lab), f"{which} label {lab!r} of {ax.get_title()!r}"
     for text in [ax.get_title() for ax in fig.axes] + [fig.get_suptitle()]:
@@ -122,8 +125,9 @@ def test_display_units_and_channel_labels():
     # An output channel named like its key is not shown as "omega.omega".
     title, ylab, _ = channel_display("omega", "output:omega", "omega", "rad/s")
     assert "omega.omega" not in title and "pitch rate" in title
-    title, ylab, _ = channel_display("descent_rate", "output:descent_rate",
-                                     "descent_rate", "m/s")  # fmt: skip
+    title, ylab, _ = channel_display(
+        "descent_rate", "output:descent_rate", "descent_rate", "m/s"
+    )
     assert title == "descent rate" and ylab == "descent rate (m/s)"
     assert quantity_label("time_of_flight") == "time of flight (s)"
     assert quantity_label("swing_max_deg").endswith("(deg)")
@@ -148,8 +152,9 @@ def small_fit():
     log = _log(0)
     t = log["x"].t
     ctl = Channel("sticks", "control", t, np.stack([0.1 * t, -0.05 * t], 1))
-    log = FlightLog({**{c.name: c for c in log}, "sticks": ctl},
-                    source="/flights/drop_7.csv")  # fmt: skip
+    log = FlightLog(
+        {**{c.name: c for c in log}, "sticks": ctl}, source="/flights/drop_7.csv"
+    )
     fit_log, held = holdout_split(log, 3.0, 4.0)
     res = fit(TRUE, FitRecord(fit_log, Y0 * 0.8), FREE)
     assert res.converged, res.message
@@ -226,22 +231,29 @@ def test_validation_figure_altitude_degrees_and_span():
 
 
 def test_descent_figure_time_axis_and_drag_areas():
-    phases = [DescentPhase("drogue", 0.8, "time", at=-100.0, t_fill=1.0),
-              DescentPhase("main", 12.0, "time", at=30.0, t_fill=2.0, exclude=4.0)]  # fmt: skip
+    phases = [
+        DescentPhase("drogue", 0.8, "time", at=-100.0, t_fill=1.0),
+        DescentPhase("main", 12.0, "time", at=30.0, t_fill=2.0, exclude=4.0),
+    ]
     system = PointMassDescent(25.0, phases)
     # The log starts 40 s before the launch (pad time), the fit at t = 0.
     t = np.linspace(-40.0, 60.0, 201)
     h = np.where(t < 0, 0.0, 1500.0 - 20.0 * np.clip(t, 0, None))
-    log = FlightLog({"baro": Channel("baro", "altitude", t, h[:, None])},
-                    source="/logs/rocket.csv")  # fmt: skip
+    log = FlightLog(
+        {"baro": Channel("baro", "altitude", t, h[:, None])}, source="/logs/rocket.csv"
+    )
     result = types.SimpleNamespace(
         system=system,
         y0s=[jnp.array([0.0, 0.0, -1500.0, 0.0, 0.0, 20.0])],
         names=["drogue.CdS", "main.CdS"],
         uncertainty=types.SimpleNamespace(std_coloured=np.array([0.01, 0.3])),
     )
-    info = dict(t0=0.0, t1=60.0, changes={"drogue": -100.0, "main": 30.0},
-                windows={"drogue": (-100.0, -100.0), "main": (30.0, 34.0)})  # fmt: skip
+    info = dict(
+        t0=0.0,
+        t1=60.0,
+        changes={"drogue": -100.0, "main": 30.0},
+        windows={"drogue": (-100.0, -100.0), "main": (30.0, 34.0)},
+    )
     fig = descent_figure(result, types.SimpleNamespace(log=log), info)
     check_labels(fig)
     lo, hi = fig.axes[2].get_xlim()
@@ -279,9 +291,15 @@ def _check_controls(fig):
 
 
 def test_canopy_trajectory_figure():
-    out = _controls({"position_ned": _vec3(T, 0.5 * T, -500 + 5 * T),
-                     "altitude": 500 - 5 * T, "seed_angles": _vec3(0.1, 0.05, 0.0),
-                     "airspeed": 8 + 0 * T, "velocity_ned": _vec3(1, 0.5, 5)})  # fmt: skip
+    out = _controls(
+        {
+            "position_ned": _vec3(T, 0.5 * T, -500 + 5 * T),
+            "altitude": 500 - 5 * T,
+            "seed_angles": _vec3(0.1, 0.05, 0.0),
+            "airspeed": 8 + 0 * T,
+            "velocity_ned": _vec3(1, 0.5, 5),
+        }
+    )
     fig = _canopy._figure(T, out, ALL, "para")
     check_labels(fig)
     _check_controls(fig)
@@ -290,13 +308,20 @@ def test_canopy_trajectory_figure():
 
 
 def test_tethered_trajectory_figure():
-    system = types.SimpleNamespace(bodies=[None, types.SimpleNamespace(prefix="bp.")],
-                                   links=[types.SimpleNamespace(prefix="link.")])  # fmt: skip
-    out = _controls({"position_ned": _vec3(T, 0, -300 + 3 * T),
-                     "bp.position_ned": _vec3(T, 0, -290 + 3 * T),
-                     "link.tension_a": 500 + 0 * T, "link.tension_b": 490 + 0 * T,
-                     "seed_angles": _vec3(0.1, 0, 0),
-                     "bp.seed_angles": _vec3(0.2, 0, 0)})  # fmt: skip
+    system = types.SimpleNamespace(
+        bodies=[None, types.SimpleNamespace(prefix="bp.")],
+        links=[types.SimpleNamespace(prefix="link.")],
+    )
+    out = _controls(
+        {
+            "position_ned": _vec3(T, 0, -300 + 3 * T),
+            "bp.position_ned": _vec3(T, 0, -290 + 3 * T),
+            "link.tension_a": 500 + 0 * T,
+            "link.tension_b": 490 + 0 * T,
+            "seed_angles": _vec3(0.1, 0, 0),
+            "bp.seed_angles": _vec3(0.2, 0, 0),
+        }
+    )
     fig = _tethered._figure(T, out, ALL, system, "kite")
     check_labels(fig)
     _check_controls(fig)
@@ -307,10 +332,16 @@ def test_tethered_trajectory_figure():
 
 
 def test_groundkite_trajectory_figure():
-    out = _controls({"position_ned": _vec3(100 + T, 0, -80 - T), "airspeed": 20 + T,
-                     "tether_force": 1e3 + T, "tether_force_b": 9e2 + T,
-                     "reel_speed": 2 + 0 * T,
-                     "tether.nodes_ned": np.zeros((T.size, 5, 3))})  # fmt: skip
+    out = _controls(
+        {
+            "position_ned": _vec3(100 + T, 0, -80 - T),
+            "airspeed": 20 + T,
+            "tether_force": 1e3 + T,
+            "tether_force_b": 9e2 + T,
+            "reel_speed": 2 + 0 * T,
+            "tether.nodes_ned": np.zeros((T.size, 5, 3)),
+        }
+    )
     fig = _groundkite._figure(T, out, ALL, "kitepower")
     check_labels(fig)
     cax = _check_controls(fig)
@@ -327,10 +358,15 @@ def test_descent_simulation_figure():
 
 def test_planar_history_figure():
     system = types.SimpleNamespace(time_scale=lambda: 0.02, is_dimensional=True)
-    outs = {"tau": T, "alpha_plus_beta": 0.1 * np.cos(T), "alpha": 0.1 + 0 * T,
-            "beta": 0 * T}  # fmt: skip
-    fig = _planar._history_figure(system, types.SimpleNamespace(path="/x/seed.toml"),
-                                  outs, 0.1 * np.cos(T))  # fmt: skip
+    outs = {
+        "tau": T,
+        "alpha_plus_beta": 0.1 * np.cos(T),
+        "alpha": 0.1 + 0 * T,
+        "beta": 0 * T,
+    }
+    fig = _planar._history_figure(
+        system, types.SimpleNamespace(path="/x/seed.toml"), outs, 0.1 * np.cos(T)
+    )
     check_labels(fig)
     assert "eqs" not in fig.axes[1].get_ylabel()
 
@@ -343,13 +379,16 @@ def test_planar_history_figure():
 def _mc_result(n=400):
     design = sample_design([Variable("mass", Uniform(20.0, 30.0))], n, 3)
     rng = np.random.default_rng(0)
-    q = {"landing_x_N": 50 + 30 * rng.standard_normal(n),
-         "landing_y_E": -20 + 10 * rng.standard_normal(n),
-         "time_of_flight": 100 + rng.standard_normal(n),
-         "descent_rate_mean": 6 + 0.1 * rng.standard_normal(n)}  # fmt: skip
+    q = {
+        "landing_x_N": 50 + 30 * rng.standard_normal(n),
+        "landing_y_E": -20 + 10 * rng.standard_normal(n),
+        "time_of_flight": 100 + rng.standard_normal(n),
+        "descent_rate_mean": 6 + 0.1 * rng.standard_normal(n),
+    }
     ok = np.ones(n, bool)
-    return MonteCarloResult(design, ok, ok, q, 100 + 0 * q["landing_x_N"], (0.0, 0.0),
-                            True)  # fmt: skip
+    return MonteCarloResult(
+        design, ok, ok, q, 100 + 0 * q["landing_x_N"], (0.0, 0.0), True
+    )
 
 
 def test_footprint_figure_wind_arrow_and_cep():
@@ -383,16 +422,26 @@ def test_histograms_figure_units():
     }
 
 
-CFG = types.SimpleNamespace(names=["mass", "CdS"], lows=[20.0, 0.5], highs=[30.0, 1.0],
-                            quantities=["time_of_flight", "descent_rate_mean"])  # fmt: skip
+CFG = types.SimpleNamespace(
+    names=["mass", "CdS"],
+    lows=[20.0, 0.5],
+    highs=[30.0, 1.0],
+    quantities=["time_of_flight", "descent_rate_mean"],
+)
 
 
 def test_tornado_figure_units():
-    tor = {"nominal": {"time_of_flight": 100.0, "descent_rate_mean": 6.0},
-           "at_low": {"time_of_flight": {"mass": 105.0, "CdS": 90.0},
-                      "descent_rate_mean": {"mass": 5.5, "CdS": 7.0}},
-           "at_high": {"time_of_flight": {"mass": 96.0, "CdS": 108.0},
-                       "descent_rate_mean": {"mass": 6.4, "CdS": None}}}  # fmt: skip
+    tor = {
+        "nominal": {"time_of_flight": 100.0, "descent_rate_mean": 6.0},
+        "at_low": {
+            "time_of_flight": {"mass": 105.0, "CdS": 90.0},
+            "descent_rate_mean": {"mass": 5.5, "CdS": 7.0},
+        },
+        "at_high": {
+            "time_of_flight": {"mass": 96.0, "CdS": 108.0},
+            "descent_rate_mean": {"mass": 6.4, "CdS": None},
+        },
+    }
     local = {
         "scaled_by_half_range": {
             "time_of_flight": {"mass": -4.5, "CdS": 9.0},
@@ -407,12 +456,20 @@ def test_tornado_figure_units():
 
 
 def test_sobol_intervals_inside_the_axis():
-    sob = {"rows_used": 64, "runs": 256, "indices": {
-        "time_of_flight": {"mass": dict(S1=0.95, S1_conf=0.3, ST=1.02, ST_conf=0.25),
-                           "CdS": dict(S1=0.01, S1_conf=0.08, ST=0.02, ST_conf=0.04)},
-        "descent_rate_mean": {"mass": dict(S1=0.4, S1_conf=0.1, ST=0.5, ST_conf=0.1),
-                              "CdS": dict(S1=0.5, S1_conf=0.1, ST=None,
-                                          ST_conf=None)}}}  # fmt: skip
+    sob = {
+        "rows_used": 64,
+        "runs": 256,
+        "indices": {
+            "time_of_flight": {
+                "mass": dict(S1=0.95, S1_conf=0.3, ST=1.02, ST_conf=0.25),
+                "CdS": dict(S1=0.01, S1_conf=0.08, ST=0.02, ST_conf=0.04),
+            },
+            "descent_rate_mean": {
+                "mass": dict(S1=0.4, S1_conf=0.1, ST=0.5, ST_conf=0.1),
+                "CdS": dict(S1=0.5, S1_conf=0.1, ST=None, ST_conf=None),
+            },
+        },
+    }
     fig = sobol_figure(CFG, sob)
     check_labels(fig)
     for ax, q in zip(fig.axes, CFG.quantities, strict=True):
