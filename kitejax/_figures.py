@@ -178,7 +178,7 @@ def shade_span(ax, span, label: str | None = "held out (--validate)") -> None:
     """Shade the time span `span = (t0, t1)` on `ax` (a held-out validation span)."""
     if span is None:
         return
-    ax.axvspan(float(span[0]), float(span[1]), color="C1", alpha=0.12, lw=0,
+    ax.axvspan(float(span[0]), float(span[1]), color="C2", alpha=0.12, lw=0,
                label=label)  # fmt: skip
 
 
@@ -205,10 +205,11 @@ def controls_panel(ax, t, delta, delta_delta, *, reel_speed=None, names=None) ->
     ax.set_title("controls", fontsize=9)
     ax.grid(alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
+    top = ax
     if reel_speed is not None:
-        tw = ax.twinx()
-        tw.plot(t, np.asarray(reel_speed), color="C2", ls="--", label="reel-out speed")
-        tw.set_ylabel(axis_label("reel-out speed", "m/s"))
-        h2, l2 = tw.get_legend_handles_labels()
+        top = ax.twinx()  # drawn over `ax`: the legend goes on it
+        top.plot(t, np.asarray(reel_speed), color="C2", ls="--", label="reel-out speed")
+        top.set_ylabel(axis_label("reel-out speed", "m/s"))
+        h2, l2 = top.get_legend_handles_labels()
         handles, labels = handles + h2, labels + l2
-    ax.legend(handles, labels, fontsize=7, loc="best")
+    top.legend(handles, labels, fontsize=7, loc="best", framealpha=0.9)

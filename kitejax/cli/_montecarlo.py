@@ -112,7 +112,7 @@ def _wind_arrow(ax, wind: list | None) -> None:
         ax.annotate("", xy=(0.1, 0.9), xycoords="axes fraction",
                     xytext=(-28 * ue, -28 * un), textcoords="offset points",
                     arrowprops=dict(arrowstyle="-|>", color="C0", lw=2))  # fmt: skip
-    ax.text(0.02, 0.8, "wind: " + "\n".join(lines) if speed > 0 else "no wind",
+    ax.text(0.03, 0.84, "wind: " + "\n".join(lines) if speed > 0 else "no wind",
             transform=ax.transAxes, fontsize=7, va="top", color="C0")  # fmt: skip
 
 
@@ -122,7 +122,7 @@ def footprint_figure(result: MonteCarloResult, summary: dict, wind: list | None 
 
     q = result.quantities
     ok = result.usable("landing_x_N")
-    fig, ax = plt.subplots(figsize=(6.5, 6.5))
+    fig, ax = plt.subplots(figsize=(6.5, 7.5))
     ax.plot(q["landing_y_E"][ok], q["landing_x_N"][ok], ".", ms=3, alpha=0.5,
             label=f"landing points ({int(ok.sum())})")  # fmt: skip
     r = result.release_point
@@ -141,7 +141,7 @@ def footprint_figure(result: MonteCarloResult, summary: dict, wind: list | None 
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
     failed = summary["failed"]
     ax.set_title(f"landing footprint: {summary['members']} members, {failed} failed, "
                  f"{summary.get('not_landed', 0)} not landed", fontsize=9)  # fmt: skip

@@ -148,10 +148,11 @@ def tornado_figure(cfg, tor: dict, local: dict | None):
         _tornado_panel(ax, cfg, tor, local, q)
     for ax in axes.ravel()[len(cfg.quantities) :]:
         ax.axis("off")
-    axes.ravel()[0].legend(fontsize=7)
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7)
     fig.suptitle("one-at-a-time swings over each input's range [low, high] (others "
                  "nominal)", fontsize=10)  # fmt: skip
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return fig
 
 

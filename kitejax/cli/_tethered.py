@@ -87,7 +87,7 @@ def _figure(t, out, ok, system, name):
     ax = fig.add_subplot(gs[0, 0], projection="3d")
     for key, label in (("position_ned", b1), (p2 + "position_ned", b2)):
         p = np.asarray(out[key])[ok]
-        ax.plot(p[:, 1], p[:, 0], -p[:, 2], label=f"{label} (koush)")
+        ax.plot(p[:, 1], p[:, 0], -p[:, 2], label=f"{label}: koush path")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_zlabel("altitude h (m)")

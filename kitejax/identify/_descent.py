@@ -936,11 +936,12 @@ def _descent_xlim(series, t0: float, t1: float) -> tuple[float, float]:
     return lo - pad, t1 + pad
 
 
-def _annotate_phases(ax, result, info, t1: float) -> None:
+def _annotate_phases(ax, result, info, xlim: tuple[float, float]) -> None:
     """Per phase: the change time, the span left out, and the fitted drag area
-    written over its phase."""
+    written over the visible part of its phase."""
     phases = list(result.system.phases)
     starts = [info["changes"][p.name] for p in phases]
+    labelled = False
     for i, p in enumerate(phases):
         c = starts[i]
         lo, hi = info["windows"][p.name]
@@ -948,10 +949,12 @@ def _annotate_phases(ax, result, info, t1: float) -> None:
             a.axvline(c, color="k", lw=0.6, ls="--")
             if hi > lo:
                 a.axvspan(lo, hi, color="r", alpha=0.12, lw=0,
-                          label="left out" if i == 0 else None)  # fmt: skip
-        end = starts[i + 1] if i + 1 < len(phases) else t1
+                          label=None if labelled else "left out")  # fmt: skip
+        labelled = labelled or hi > lo
+        end = min(starts[i + 1] if i + 1 < len(phases) else xlim[1], xlim[1])
+        mid = 0.5 * (max(c, xlim[0]) + end)
         box = dict(boxstyle="round", fc="w", ec="0.7")
-        ax[2].annotate(_drag_area_note(result, p), (0.5 * (c + end), float(p.CdS)),
+        ax[2].annotate(_drag_area_note(result, p), (mid, float(p.CdS)),
                        textcoords="offset points", xytext=(0, 6), ha="center",
                        fontsize=8, bbox=box)  # fmt: skip
 
@@ -988,14 +991,15 @@ def descent_figure(result, record: FitRecord, info: dict):
     ax[0].plot(t, np.asarray(out["altitude"]), "C0", label="fitted model")
     ax[1].plot(t, np.asarray(out["sink_rate"]), "C0", label="fitted model")
     ax[2].plot(t, np.asarray(out["drag_area"]), "C1", label="fitted model")
-    _annotate_phases(ax, result, info, t1)
+    xlim = _descent_xlim(series, t0, t1)
+    _annotate_phases(ax, result, info, xlim)
     ax[0].set_ylabel("altitude above ground h (m)")
     ax[1].set_ylabel("sink rate (m/s)")
     ax[1].set_ylim(0, 1.3 * float(np.nanmax(np.asarray(out["sink_rate"]))))
     ax[2].set_ylabel("drag area C_D S (m^2)")
     ax[2].set_yscale("log")
     ax[2].set_xlabel(TIME_LABEL)
-    ax[2].set_xlim(*_descent_xlim(series, t0, t1))
+    ax[2].set_xlim(*xlim)
     for a in ax:
         a.legend(loc="upper right", fontsize=8)
         a.grid(alpha=0.3)
