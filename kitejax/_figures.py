@@ -168,9 +168,11 @@ def body_name(prefix: str) -> str:
 
 
 def record_title(source: str, k: int, n_records: int = 1) -> str:
-    """A record's figure title: the log's file name (and the record number when a fit
-    has several)."""
+    """A record's figure title: the log's file name with its folder (`"drop_3/log.csv"`)
+    and the record number when a fit has several."""
+    parent = os.path.basename(os.path.dirname(os.path.abspath(source))) if source else ""
     name = os.path.basename(source) if source else f"record {k}"
+    name = f"{parent}/{name}" if parent else name
     return name if n_records == 1 or not source else f"{name} (record {k})"
 
 

@@ -131,7 +131,8 @@ def test_display_units_and_channel_labels():
     assert title == "descent rate" and ylab == "descent rate (m/s)"
     assert quantity_label("time_of_flight") == "time of flight (s)"
     assert quantity_label("swing_max_deg").endswith("(deg)")
-    assert record_title("/data/flights/drop_3.csv", 0) == "drop_3.csv"
+    assert record_title("/data/flights/drop_3.csv", 0) == "flights/drop_3.csv"
+    assert record_title("/data/drop_4/log.csv", 1, 2) == "drop_4/log.csv (record 1)"
     assert record_title("", 2) == "record 2"
 
 
@@ -168,7 +169,7 @@ def test_fit_series_figures(small_fit, what):
     res, _ = small_fit
     fig = _figure_series(res, 0, what, (3.0, 4.0))
     check_labels(fig)
-    assert fig.get_suptitle().startswith("drop_7.csv: ")
+    assert fig.get_suptitle().startswith("flights/drop_7.csv: ")
     titles = [a.get_title() for a in fig.axes]
     assert "x.x" not in " ".join(titles) and "x" in titles and "v" in titles
     if what == "autocorr":
@@ -214,7 +215,7 @@ def test_validation_figure_altitude_degrees_and_span():
     val = Validation(log, (10.0, 20.0), 5.0, preds, {}, [], True, [])
     fig = _figure(val)
     check_labels(fig)
-    assert fig.get_suptitle().startswith("flight_12.csv: validation")
+    assert fig.get_suptitle().startswith("logs/flight_12.csv: validation")
     alt = _panel(fig, "altitude")
     measured, predicted = alt.lines[0].get_ydata(), alt.lines[1].get_ydata()
     np.testing.assert_allclose(measured, -pos[:, 2])  # h = -D, positive, decreasing
@@ -227,7 +228,8 @@ def test_validation_figure_altitude_degrees_and_span():
     np.testing.assert_allclose(q.lines[1].get_ydata(), np.degrees(1.1 * gyro[:, 1]))
     assert "deg/s" in q.get_ylabel()
     assert (10.0, 20.0) in _spans(alt)
-    assert alt.get_xlim()[0] == pytest.approx(5.0)  # from the simulation's start
+    # a tenth of the span before it, unshaded (the prediction starts at t = 5 s)
+    assert alt.get_xlim() == pytest.approx((9.0, 20.0))
 
 
 def test_descent_figure_time_axis_and_drag_areas():
@@ -262,7 +264,7 @@ def test_descent_figure_time_axis_and_drag_areas():
     assert "main: C_D S = 12 +- 0.3 m^2" in notes
     assert "drogue: C_D S = 0.8 +- 0.01 m^2" in notes
     assert fig.axes[0].get_ylabel().startswith("altitude")
-    assert fig.get_suptitle().startswith("rocket.csv: ")
+    assert fig.get_suptitle().startswith("logs/rocket.csv: ")
 
 
 # ------------------------------------------------------------------------------------

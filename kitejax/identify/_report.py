@@ -440,12 +440,13 @@ def _figure_correlation(result):
                 r = u.correlation[i, j]
                 strong = abs(r) > 0.9 and i != j
                 ax.text(j, i, f"{r:.2f}", ha="center", va="center", fontsize=5,
-                        color="w" if strong else "k",
+                        color="w" if abs(r) > 0.6 else "k",
                         fontweight="bold" if strong else "normal")  # fmt: skip
     cb = fig.colorbar(im, ax=ax, fraction=0.046)
     cb.set_label(axis_label("correlation r", UNITLESS))
     ax.set_title(
-        "parameter correlation (red +1, blue -1; |r| > 0.9 in bold white)", fontsize=9
+        "parameter correlation (red +1, blue -1; |r| > 0.9 off the diagonal in bold)",
+        fontsize=9,
     )
     fig.tight_layout()
     return fig

@@ -552,6 +552,13 @@ def format_recovery(rows: Sequence[dict]) -> str:
 # ----------------------------------------------------------------------------------------
 
 
+def _xlim(val: Validation) -> tuple[float, float]:
+    """The held-out span and a tenth of its width before it (back to the time the
+    prediction starts from at most), so that the shading shows where it begins."""
+    t0, t1 = val.span
+    return max(min(val.t_start, t0), t0 - 0.1 * (t1 - t0)), t1
+
+
 def _figure(val: Validation):
     """Measured vs predicted per channel component on the held-out span (shaded),
     simulated from `val.t_start`."""
@@ -570,7 +577,7 @@ def _figure(val: Validation):
         shade_span(ax, val.span)
         ax.plot(t, z, ".", ms=1.5, color="0.55", label="measured")
         ax.plot(t, y, "-", lw=1.0, color="C1", label="predicted")
-        ax.set_xlim(min(val.t_start, val.span[0]), val.span[1])
+        ax.set_xlim(_xlim(val))
         ax.set_title(title, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.set_xlabel(TIME_LABEL, fontsize=7)
