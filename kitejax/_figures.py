@@ -150,12 +150,17 @@ _QUANTITIES: dict[str, tuple[str, str]] = {
 }
 
 
+# Units of a dimensionless planar system (speed v0, force pi rho r^2 v0^2, time tau).
+_DIMENSIONLESS = {"m/s": "v0", "N": "pi rho r^2 v0^2", "s": "tau"}
+
+
 def quantity_label(key: str, dimensional: bool = True) -> str:
     """Axis label of a quantity of interest, e.g. `"time of flight (s)"`. For a
-    dimensionless planar system the speeds and forces are in its reference units."""
+    dimensionless planar system (`dimensional=False`) the speeds, forces and times are
+    in its reference units."""
     what, unit = _QUANTITIES.get(key, (key.replace("_", " "), UNITLESS))
-    if not dimensional and unit in ("m/s", "N", "s"):
-        unit = {"m/s": "v0", "N": "reference force", "s": "r / v0"}[unit]
+    if not dimensional and unit in _DIMENSIONLESS:
+        unit = _DIMENSIONLESS[unit]
     return axis_label(what, unit)
 
 

@@ -131,6 +131,8 @@ def test_display_units_and_channel_labels():
     assert title == "descent rate" and ylab == "descent rate (m/s)"
     assert quantity_label("time_of_flight") == "time of flight (s)"
     assert quantity_label("swing_max_deg").endswith("(deg)")
+    assert quantity_label("descent_rate_mean", dimensional=False).endswith("(v0)")
+    assert quantity_label("swing_max_deg", dimensional=False).endswith("(deg)")
     assert record_title("/data/flights/drop_3.csv", 0) == "flights/drop_3.csv"
     assert record_title("/data/drop_4/log.csv", 1, 2) == "drop_4/log.csv (record 1)"
     assert record_title("", 2) == "record 2"

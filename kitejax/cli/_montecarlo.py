@@ -165,10 +165,12 @@ def wind_arrows(case) -> list | None:
     return [(h, *map(float, np.asarray(wind.velocity(h))[:2])) for h in heights]
 
 
-def plot_histograms(path: str, result: MonteCarloResult) -> None:
+def plot_histograms(
+    path: str, result: MonteCarloResult, dimensional: bool = True
+) -> None:
     import matplotlib.pyplot as plt
 
-    fig = histograms_figure(result)
+    fig = histograms_figure(result, dimensional)
     atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
@@ -250,6 +252,7 @@ def montecarlo_command(args) -> int:
     if not args.no_plot:
         if summary.get("footprint", {}).get("points", 0) > 0:
             plot_footprint(files["footprint.png"], res, summary, wind_arrows(case))
-        plot_histograms(files["histograms.png"], res)
+        plot_histograms(files["histograms.png"], res,
+                        getattr(case.system, "is_dimensional", True))  # fmt: skip
     print(f"wrote {out}")
     return 0

@@ -96,10 +96,10 @@ def _grid(n):
     return -(-n // cols), cols
 
 
-def plot_tornado(path, cfg, tor: dict, local: dict | None) -> None:
+def plot_tornado(path, cfg, tor: dict, local: dict | None, dimensional=True) -> None:
     import matplotlib.pyplot as plt
 
-    fig = tornado_figure(cfg, tor, local)
+    fig = tornado_figure(cfg, tor, local, dimensional)
     atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
@@ -108,7 +108,7 @@ def _as_array(values) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in values], dtype=float)
 
 
-def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str) -> None:
+def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str, dim: bool) -> None:
     """One quantity's swings: bars from the nominal value to the value at each input's
     low and high end, longest on top; the local derivative's linear prediction as
     markers."""
@@ -131,13 +131,13 @@ def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str) -> None:
     ticks = [f"{cfg.names[j]}\n[{cfg.lows[j]:.3g}, {cfg.highs[j]:.3g}]" for j in order]
     ax.set_yticks(y, ticks, fontsize=7)
     ax.invert_yaxis()
-    ax.set_xlabel(quantity_label(q), fontsize=8)
+    ax.set_xlabel(quantity_label(q, dim), fontsize=8)
     ax.set_ylabel(CATEGORY_INPUT, fontsize=8)
-    ax.set_title(quantity_label(q).rsplit(" (", 1)[0], fontsize=9)
+    ax.set_title(quantity_label(q, dim).rsplit(" (", 1)[0], fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
 
 
-def tornado_figure(cfg, tor: dict, local: dict | None):
+def tornado_figure(cfg, tor: dict, local: dict | None, dimensional: bool = True):
     """Per quantity, the one-at-a-time swings (see [`plot_tornado`][])."""
     import matplotlib.pyplot as plt
 
@@ -145,7 +145,7 @@ def tornado_figure(cfg, tor: dict, local: dict | None):
     fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 0.6 * len(cfg.names) * rows
                              + 1.8 * rows), squeeze=False)  # fmt: skip
     for ax, q in zip(axes.ravel(), cfg.quantities, strict=False):
-        _tornado_panel(ax, cfg, tor, local, q)
+        _tornado_panel(ax, cfg, tor, local, q, dimensional)
     for ax in axes.ravel()[len(cfg.quantities) :]:
         ax.axis("off")
     handles, labels = axes.ravel()[0].get_legend_handles_labels()
@@ -156,15 +156,15 @@ def tornado_figure(cfg, tor: dict, local: dict | None):
     return fig
 
 
-def plot_sobol(path, cfg, sob: dict) -> None:
+def plot_sobol(path, cfg, sob: dict, dimensional: bool = True) -> None:
     import matplotlib.pyplot as plt
 
-    fig = sobol_figure(cfg, sob)
+    fig = sobol_figure(cfg, sob, dimensional)
     atomic_savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
-def _sobol_panel(ax, cfg, e: dict, q: str) -> None:
+def _sobol_panel(ax, cfg, e: dict, q: str, dim: bool) -> None:
     """One quantity's first-order and total indices with their 95 % intervals; the y
     axis spans [0, 1] and every interval, whatever lies outside [0, 1]."""
     x = np.arange(len(cfg.names))
@@ -184,18 +184,18 @@ def _sobol_panel(ax, cfg, e: dict, q: str) -> None:
     ax.axhline(1, color="0.5", lw=0.6, ls=":")
     ax.set_xlabel(CATEGORY_INPUT, fontsize=8)
     ax.set_ylabel("Sobol index (-)", fontsize=8)
-    ax.set_title(quantity_label(q), fontsize=9)
+    ax.set_title(quantity_label(q, dim), fontsize=9)
     ax.grid(axis="y", alpha=0.3)
 
 
-def sobol_figure(cfg, sob: dict):
+def sobol_figure(cfg, sob: dict, dimensional: bool = True):
     """Per quantity, S1 and ST with their intervals (see [`plot_sobol`][])."""
     import matplotlib.pyplot as plt
 
     rows, cols = _grid(len(cfg.quantities))
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
     for ax, q in zip(axes.ravel(), cfg.quantities, strict=False):
-        _sobol_panel(ax, cfg, sob["indices"][q], q)
+        _sobol_panel(ax, cfg, sob["indices"][q], q, dimensional)
     for ax in axes.ravel()[len(cfg.quantities) :]:
         ax.axis("off")
     axes.ravel()[0].legend(fontsize=7)
@@ -232,10 +232,12 @@ def sensitivity_command(args) -> int:
     atomic_write_text(files["sensitivity.json"],
                       json.dumps(out, indent=2, allow_nan=False) + "\n")  # fmt: skip
     if not args.no_plot:
+        dim = getattr(case.system, "is_dimensional", True)
         if "tornado" in out:
-            plot_tornado(files["tornado.png"], cfg, out["tornado"], out.get("local"))
+            plot_tornado(files["tornado.png"], cfg, out["tornado"], out.get("local"),
+                         dim)  # fmt: skip
         if "sobol" in out:
-            plot_sobol(files["sobol.png"], cfg, out["sobol"])
+            plot_sobol(files["sobol.png"], cfg, out["sobol"], dim)
     print(f"wrote {args.out}")
     return 0
 
