@@ -3,9 +3,10 @@ conversions people read (altitude up, angles in degrees), the controls panel and
 shading of a held-out span.
 
 Every axis label reads `what (unit)`; `(-)` marks a quantity without a unit (a
-correlation, a Sobol index, a load factor in g is `(g)`). Channels and outputs logged in
-radians are shown in degrees (`deg`, `deg/s`), measured and predicted values alike, and
-the label says so. A position's down component `D` is shown as altitude `h = -D`.
+correlation, a Sobol index); axes of names (parameters, inputs) carry none. Channels and
+outputs logged in radians are shown in degrees (`deg`, `deg/s`), measured and predicted
+values alike, and the label says so. A position's down component `D` is shown as
+altitude `h = -D`.
 
 Only numpy is imported here; matplotlib is imported by the functions that draw.
 """
@@ -19,6 +20,8 @@ import numpy as np
 
 __all__ = [
     "CATEGORY_LABELS",
+    "INPUT_LABEL",
+    "PARAMETER_LABEL",
     "TIME_LABEL",
     "UNITLESS",
     "axis_label",
@@ -36,7 +39,9 @@ UNITLESS = "-"
 
 TIME_LABEL = "time t (s)"
 
-CATEGORY_LABELS = frozenset({"input (varied over its range)", "parameter"})
+INPUT_LABEL = "input (varied over its range)"
+PARAMETER_LABEL = "parameter"
+CATEGORY_LABELS = frozenset({INPUT_LABEL, PARAMETER_LABEL})
 """Axis labels of categorical axes (names, not numbers): they carry no unit."""
 
 _DEG = 180.0 / math.pi
@@ -102,14 +107,19 @@ OUTPUT_NAMES: dict[str, str] = {
     "alpha1": "angle of attack alpha_1",
     "sideslip": "sideslip angle",
     "tether_force": "tether tension at the ground",
-    "x": "x",
-    "v": "v",
 }
 
 
 def _output_name(key: str, component: str) -> str:
-    name = OUTPUT_NAMES.get(key, key.replace("_", " "))
-    return name if component in (key, "") else f"{name} {component}"
+    """`"omega"` -> `"pitch rate omega"`; a body's output `"bp.alpha1"` ->
+    `"angle of attack alpha_1 of the braking parachute (bp)"`."""
+    prefix, _, base = key.rpartition(".")
+    name = OUTPUT_NAMES.get(base, base.replace("_", " "))
+    if prefix:
+        name = f"{name} of the {body_name(prefix + '.')}"
+    if component in (key, base, ""):
+        return name
+    return f"{name} {component.replace(key, base)}"
 
 
 def channel_display(channel: str, kind: str, component: str, unit: str):
@@ -164,7 +174,12 @@ def quantity_label(key: str, dimensional: bool = True) -> str:
     return axis_label(what, unit)
 
 
-_BODIES = {"": "main canopy", "bp.": "braking parachute (bp)", "payload.": "payload"}
+_BODIES = {
+    "": "main canopy",
+    "bp.": "braking parachute (bp)",
+    "payload.": "payload",
+    "tether.": "tether",
+}
 
 
 def body_name(prefix: str) -> str:

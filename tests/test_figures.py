@@ -129,6 +129,10 @@ def test_display_units_and_channel_labels():
         "descent_rate", "output:descent_rate", "descent_rate", "m/s"
     )
     assert title == "descent rate" and ylab == "descent rate (m/s)"
+    # A second body's output names the body in words, with no dotted key.
+    title, ylab, _ = channel_display("bp_aoa", "output:bp.alpha1", "bp.alpha1", "rad")
+    assert title == "angle of attack alpha_1 of the braking parachute (bp) [bp_aoa]"
+    assert ylab == "angle of attack alpha_1 of the braking parachute (deg, logged in rad)"
     assert quantity_label("time_of_flight") == "time of flight (s)"
     assert quantity_label("swing_max_deg").endswith("(deg)")
     assert quantity_label("descent_rate_mean", dimensional=False).endswith("(v0)")

@@ -23,7 +23,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
-from .._figures import quantity_label
+from .._figures import INPUT_LABEL, quantity_label
 from ..analysis._sampling import Uniform, Variable
 from ..analysis._sensitivity import local_sensitivities, tornado
 from ..analysis._sobol import sobol_montecarlo
@@ -88,9 +88,6 @@ def _sobol_block(cfg, case, n, seed, progress) -> dict:
             "indices": clean}  # fmt: skip
 
 
-CATEGORY_INPUT = "input (varied over its range)"
-
-
 def _grid(n):
     cols = min(3, n)
     return -(-n // cols), cols
@@ -132,7 +129,7 @@ def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str, dim: bool) ->
     ax.set_yticks(y, ticks, fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel(quantity_label(q, dim), fontsize=8)
-    ax.set_ylabel(CATEGORY_INPUT, fontsize=8)
+    ax.set_ylabel(INPUT_LABEL, fontsize=8)
     ax.set_title(quantity_label(q, dim).rsplit(" (", 1)[0], fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
 
@@ -182,7 +179,7 @@ def _sobol_panel(ax, cfg, e: dict, q: str, dim: bool) -> None:
     ax.set_ylim(ends.min() - pad, ends.max() + pad)
     ax.axhline(0, color="k", lw=0.6)
     ax.axhline(1, color="0.5", lw=0.6, ls=":")
-    ax.set_xlabel(CATEGORY_INPUT, fontsize=8)
+    ax.set_xlabel(INPUT_LABEL, fontsize=8)
     ax.set_ylabel("Sobol index (-)", fontsize=8)
     ax.set_title(quantity_label(q, dim), fontsize=9)
     ax.grid(axis="y", alpha=0.3)

@@ -26,6 +26,7 @@ import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
 from .._figures import (
+    PARAMETER_LABEL,
     TIME_LABEL,
     UNITLESS,
     axis_label,
@@ -432,8 +433,8 @@ def _figure_correlation(result):
     im = ax.imshow(u.correlation, vmin=-1, vmax=1, cmap="RdBu_r")
     ax.set_xticks(range(m), u.names, rotation=90, fontsize=7)
     ax.set_yticks(range(m), u.names, fontsize=7)
-    ax.set_xlabel("parameter")
-    ax.set_ylabel("parameter")
+    ax.set_xlabel(PARAMETER_LABEL)
+    ax.set_ylabel(PARAMETER_LABEL)
     if m <= 25:
         for i in range(m):
             for j in range(m):
