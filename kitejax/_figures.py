@@ -32,6 +32,7 @@ __all__ = [
     "quantity_label",
     "record_title",
     "shade_span",
+    "widen_3d",
 ]
 
 UNITLESS = "-"
@@ -235,3 +236,14 @@ def controls_panel(ax, t, delta, delta_delta, *, reel_speed=None, names=None) ->
         h2, l2 = top.get_legend_handles_labels()
         handles, labels = handles + h2, labels + l2
     top.legend(handles, labels, fontsize=7, loc="best", framealpha=0.9)
+
+
+def widen_3d(ax, min_span: float = 2.0) -> None:
+    """Give each axis of a 3-D path plot at least `min_span` metres (a path straight
+    down would otherwise show a round-off-sized axis with an offset label)."""
+    for get, set_ in ((ax.get_xlim, ax.set_xlim), (ax.get_ylim, ax.set_ylim),
+                      (ax.get_zlim, ax.set_zlim)):  # fmt: skip
+        lo, hi = get()
+        if hi - lo < min_span:
+            mid = 0.5 * (lo + hi)
+            set_(mid - 0.5 * min_span, mid + 0.5 * min_span)

@@ -337,6 +337,8 @@ def test_tethered_trajectory_figure():
     assert "braking parachute" in text and "bp:" not in text
     z = fig.axes[0].lines[0].get_data_3d()[2]
     np.testing.assert_allclose(z, 300 - 3 * T)  # altitude up
+    lo, hi = fig.axes[0].get_ylim()  # north: the path has none, the axis 2 m
+    assert hi - lo == pytest.approx(2.0)
 
 
 def test_groundkite_trajectory_figure():

@@ -63,7 +63,7 @@ def _figure(t, out, ok, name):
     controls (depower, steering, reel-out speed) of one simulated ground-kite flight."""
     import matplotlib.pyplot as plt
 
-    from .._figures import TIME_LABEL, controls_panel
+    from .._figures import TIME_LABEL, controls_panel, widen_3d
 
     fig = plt.figure(figsize=(11, 10))
     gs = fig.add_gridspec(3, 2, height_ratios=(1.0, 1.0, 0.7))
@@ -79,6 +79,7 @@ def _figure(t, out, ok, name):
     ax.set_ylabel("north (m)")
     ax.set_zlabel("altitude h (m)")
     ax.legend(fontsize=8)
+    widen_3d(ax)
     ax = fig.add_subplot(gs[0, 1])
     ax.plot(t, np.asarray(out["tether_force"])[ok], label="at the winch")
     ax.plot(t, np.asarray(out["tether_force_b"])[ok], "--", label="at the kite")

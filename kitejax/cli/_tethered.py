@@ -78,7 +78,7 @@ def _figure(t, out, ok, system, name):
     one simulated tethered flight."""
     import matplotlib.pyplot as plt
 
-    from .._figures import TIME_LABEL, body_name, controls_panel
+    from .._figures import TIME_LABEL, body_name, controls_panel, widen_3d
 
     p2, lp = system.bodies[1].prefix, system.links[0].prefix
     b1, b2 = body_name(""), body_name(p2)
@@ -92,6 +92,7 @@ def _figure(t, out, ok, system, name):
     ax.set_ylabel("north (m)")
     ax.set_zlabel("altitude h (m)")
     ax.legend(fontsize=8)
+    widen_3d(ax)
     ax = fig.add_subplot(gs[0, 1])
     ax.plot(t, np.asarray(out[lp + "tension_a"])[ok], label=f"at the {b1}")
     ax.plot(t, np.asarray(out[lp + "tension_b"])[ok], "--", label=f"at the {b2}")

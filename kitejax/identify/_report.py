@@ -415,7 +415,7 @@ def _figure_series(result, k, what: str, span=None):
         cax = fig.add_subplot(gs[rows, :])
         controls_panel(cax, *ctl)
         shade_span(cax, span, label=None)
-    if what == "fit":
+    if what == "fit" or (what == "residuals" and span is not None):
         axes[0].legend(fontsize=7)
     name = record_title(result.records[k].log.source, k, len(result.records))
     fig.suptitle(f"{name}: {_SERIES_TITLES[what]}", fontsize=10)
