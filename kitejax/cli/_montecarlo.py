@@ -112,7 +112,7 @@ def _wind_arrow(ax, wind: list | None) -> None:
         ax.annotate("", xy=(0.1, 0.9), xycoords="axes fraction",
                     xytext=(-28 * ue, -28 * un), textcoords="offset points",
                     arrowprops=dict(arrowstyle="-|>", color="C0", lw=2))  # fmt: skip
-    ax.text(0.03, 0.84, "wind: " + "\n".join(lines) if speed > 0 else "no wind",
+    ax.text(0.03, 0.84, "nominal wind: " + "\n".join(lines) if speed > 0 else "no wind",
             transform=ax.transAxes, fontsize=7, va="top", color="C0")  # fmt: skip
 
 
