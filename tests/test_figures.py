@@ -188,6 +188,24 @@ def test_fit_series_figures(small_fit, what):
             assert (3.0, 4.0) in _spans(ax), ax.get_title()
 
 
+def test_controls_of_a_record_from_its_schedule():
+    """Without a control channel, the controls panel draws the record's schedule;
+    an uncontrolled record has none."""
+    from kitejax.identify._report import _record_controls
+    from kitejax.physics._controls import ControlSchedule, NoControl
+
+    from .identify.test_identify import _log
+
+    log = _log(0)  # channels over [0, 4] s, no control channel
+    sched = ControlSchedule([0.0, 2.0, 4.0], [0.0, 0.3, 0.3], [0.0, 0.0, -0.1])
+    t, d, dd = _record_controls(types.SimpleNamespace(log=log, controls=sched))
+    assert t[0] == 0.0 and t[-1] == 4.0
+    np.testing.assert_allclose(d, np.minimum(0.15 * t, 0.3), atol=1e-12)
+    np.testing.assert_allclose(dd, np.where(t > 2, -0.05 * (t - 2), 0.0), atol=1e-12)
+    assert _record_controls(types.SimpleNamespace(log=log, controls=NoControl())) is None
+    assert _record_controls(types.SimpleNamespace(log=log, controls=None)) is None
+
+
 def test_correlation_figure(small_fit):
     from kitejax.identify._report import _figure_correlation
 
