@@ -132,6 +132,7 @@ def _tornado_panel(ax, cfg, tor: dict, local: dict | None, q: str, dim: bool) ->
     ax.set_ylabel(INPUT_LABEL, fontsize=8)
     ax.set_title(quantity_label(q, dim).rsplit(" (", 1)[0], fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
+    ax.ticklabel_format(axis="x", useOffset=False)  # values as they are, no "+1"
 
 
 def tornado_figure(cfg, tor: dict, local: dict | None, dimensional: bool = True):
