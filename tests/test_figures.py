@@ -256,6 +256,39 @@ def test_validation_figure_altitude_degrees_and_span():
     assert alt.get_xlim() == pytest.approx((9.0, 20.0))
 
 
+def test_fit_figure_of_a_rigid_body_record():
+    """Altitude up and gyro rates in deg/s in the fit and residual figures, measured
+    and simulated alike (a result carrying what the figures read)."""
+    from kitejax.identify._report import _figure_series
+    from kitejax.physics._controls import ControlSchedule
+
+    log, pos, gyro = _rigid_log()
+    pred = {"gnss": pos + 2.0, "gyro": 0.9 * gyro}
+    res = types.SimpleNamespace(
+        records=[types.SimpleNamespace(log=log, controls=ControlSchedule([10.0], [0.2]))],
+        channel_names=[["gnss", "gyro"]],
+        predictions=[pred],
+        residuals=[{c: log[c].values - pred[c] for c in pred}],
+        extra={},
+        residual_layout=[],
+    )
+    fit = _figure_series(res, 0, "fit")
+    check_labels(fit)
+    alt = _panel(fit, "altitude")
+    np.testing.assert_allclose(alt.lines[0].get_ydata(), -pos[:, 2])
+    np.testing.assert_allclose(alt.lines[1].get_ydata(), -(pos[:, 2] + 2.0))
+    q = _panel(fit, "pitch rate q")
+    np.testing.assert_allclose(q.lines[1].get_ydata(), np.degrees(0.9 * gyro[:, 1]))
+    assert q.get_ylabel() == "pitch rate q (deg/s, logged in rad/s)"
+    (cax,) = _controls_panels(fit)
+    np.testing.assert_allclose(cax.lines[0].get_ydata(), 0.2)
+    resid = _figure_series(res, 0, "residuals")
+    alt = _panel(resid, "altitude")
+    np.testing.assert_allclose(alt.lines[0].get_ydata(), 2.0)  # h - h_sim = -(D - D_sim)
+    q = _panel(resid, "pitch rate q")
+    np.testing.assert_allclose(q.lines[0].get_ydata(), np.degrees(0.1 * gyro[:, 1]))
+
+
 def test_descent_figure_time_axis_and_drag_areas():
     phases = [
         DescentPhase("drogue", 0.8, "time", at=-100.0, t_fill=1.0),
