@@ -321,7 +321,7 @@ def test_descent_figure_time_axis_and_drag_areas():
     assert "main: C_D S = 12 +- 0.3 m^2" in notes
     assert "drogue: C_D S = 0.8 +- 0.01 m^2" in notes
     assert fig.axes[0].get_ylabel().startswith("altitude")
-    assert fig.get_suptitle().startswith("logs/rocket.csv: ")
+    assert fig.get_suptitle().startswith("logs/rocket.csv\npoint-mass descent fit")
 
 
 # ------------------------------------------------------------------------------------

@@ -967,6 +967,7 @@ def descent_figure(result, record: FitRecord, info: dict):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import LogFormatter
 
     from .._figures import TIME_LABEL, record_title
     from ..analysis._simulate import simulate
@@ -998,12 +999,14 @@ def descent_figure(result, record: FitRecord, info: dict):
     ax[1].set_ylim(0, 1.3 * float(np.nanmax(np.asarray(out["sink_rate"]))))
     ax[2].set_ylabel("drag area C_D S (m^2)")
     ax[2].set_yscale("log")
+    ax[2].yaxis.set_major_formatter(LogFormatter())  # 0.5, 1, 2: plain numbers
+    ax[2].yaxis.set_minor_formatter(LogFormatter(minor_thresholds=(2, 0.4)))
     ax[2].set_xlabel(TIME_LABEL)
     ax[2].set_xlim(*xlim)
-    for a in ax:
-        a.legend(loc="upper right", fontsize=8)
+    for a, where in zip(ax, ("upper right", "upper right", "lower right"), strict=True):
+        a.legend(loc=where, fontsize=8)
         a.grid(alpha=0.3)
-    fig.suptitle(f"{record_title(record.log.source, 0)}: point-mass descent fit "
+    fig.suptitle(f"{record_title(record.log.source, 0)}\npoint-mass descent fit "
                  "(dashed: phase changes; red: left out after each)")  # fmt: skip
     fig.tight_layout()
     return fig
