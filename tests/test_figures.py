@@ -374,7 +374,7 @@ def test_tethered_trajectory_figure():
     out = _controls(
         {
             "position_ned": _vec3(T, 0, -300 + 3 * T),
-            "bp.position_ned": _vec3(T, 0, -290 + 3 * T),
+            "bp.position_ned": _vec3(T, 1e-11 * T, -290 + 3 * T),
             "link.tension_a": 500 + 0 * T,
             "link.tension_b": 490 + 0 * T,
             "seed_angles": _vec3(0.1, 0, 0),
@@ -388,8 +388,8 @@ def test_tethered_trajectory_figure():
     assert "braking parachute" in text and "bp:" not in text
     z = fig.axes[0].lines[0].get_data_3d()[2]
     np.testing.assert_allclose(z, 300 - 3 * T)  # altitude up
-    lo, hi = fig.axes[0].get_ylim()  # north: the path has none, the axis 2 m
-    assert hi - lo == pytest.approx(2.0)
+    lo, hi = fig.axes[0].get_ylim()  # north: round-off only; the axis >= 2 m wide
+    assert hi - lo >= 2.0 - 1e-9
 
 
 def test_groundkite_trajectory_figure():
