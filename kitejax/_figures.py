@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "CATEGORY_LABELS",
+    "CONTROLS_YLABEL",
     "INPUT_LABEL",
     "PARAMETER_LABEL",
     "TIME_LABEL",
