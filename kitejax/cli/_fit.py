@@ -213,13 +213,9 @@ def _scenario(system, doc):
 
 
 def _controls_from_log(log):
-    chans = [ch for ch in log if ch.kind == "control"]
-    if not chans:
-        return None
-    from ..physics._controls import ControlSchedule
+    from ..logs._log_controls import controls_from_log
 
-    ch = chans[0]
-    return ControlSchedule.from_series(ch.t, ch.values[:, 0], ch.values[:, 1])
+    return controls_from_log(log)
 
 
 def load_log_arg(log_path, map_path=None):

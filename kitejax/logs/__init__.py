@@ -10,6 +10,7 @@ from ._flightlog import KINDS as KINDS
 from ._flightlog import Channel as Channel
 from ._flightlog import FlightLog as FlightLog
 from ._flightlog import SensorPlacement as SensorPlacement
+from ._log_controls import controls_from_log as controls_from_log
 
 # point-mass descent
 from ._log_presets import altimeter_map_text as altimeter_map_text

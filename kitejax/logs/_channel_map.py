@@ -41,6 +41,12 @@ markov_tau = 20.0        # ... with this correlation time (s): the fit then uses
 latency = 0.2            # s
 hold = "drop"            # "drop": sample-and-hold repeats of the previous value -> gap
 
+[channels.steering]      # a logged input (kind "control": [delta, deltaDelta])
+kind = "control"
+columns = ["depower", "steering"]
+units = ["1", "1"]
+interpolation = "previous"   # zero-order hold between samples (default "linear")
+
 [channels.gps.sensor]
 body = "canopy"
 position = [0.0, 0.0, -0.5]       # m, body axes from the koush
@@ -178,6 +184,7 @@ class ChannelSpec:
     columns_where: str
     markov_sigma: tuple[float, ...] | None = None
     markov_tau: float | None = None
+    interpolation: str = "linear"
 
 
 @dataclass(frozen=True)
@@ -441,6 +448,31 @@ def _channel_noise(sec: Section, d: int) -> _Noise:
     return _Noise(sigma, markov_sigma, markov_tau)
 
 
+_INTERPOLATIONS = ("linear", "previous")
+
+
+def _channel_interpolation(sec: Section, kind: str) -> str:
+    """`interpolation` of a control channel: how the simulation reads the logged
+    input between its samples, `"linear"` (default) or `"previous"` (zero-order
+    hold: each sample held until the next, a step in the log a step in the input)."""
+    if "interpolation" not in sec:
+        return "linear"
+    if kind != "control":
+        raise sec.error(
+            f'interpolation is an option of control channels (kind = "control"), '
+            f"not of kind {kind!r}",
+            "interpolation",
+        )
+    value = sec.get_any("interpolation")
+    if value not in _INTERPOLATIONS:
+        raise sec.error(
+            f"unknown interpolation {value!r}; one of {list(_INTERPOLATIONS)} "
+            f'("previous": zero-order hold)',
+            "interpolation",
+        )
+    return value
+
+
 def _parse_channel(doc: TomlDoc, name: str, sec: Section, meta: dict) -> ChannelSpec:
     where = doc.where(sec.name)
     kind = sec.get_str("kind")
@@ -454,6 +486,7 @@ def _parse_channel(doc: TomlDoc, name: str, sec: Section, meta: dict) -> Channel
     noise = _channel_noise(sec, d)
     latency = sec.get_float("latency", 0.0)
     hold = sec.get_str("hold", "keep", choices=("keep", "drop"))
+    interpolation = _channel_interpolation(sec, kind)
     sensor = None
     if "sensor" in sec:
         sensor = _parse_sensor(sec.sub("sensor"))
@@ -475,6 +508,7 @@ def _parse_channel(doc: TomlDoc, name: str, sec: Section, meta: dict) -> Channel
         markov_tau=noise.markov_tau,
         latency=latency,
         hold=hold,
+        interpolation=interpolation,
         sensor=sensor,
         where=where,
         columns_where=doc.where(sec.name, "columns"),
@@ -934,6 +968,8 @@ def _read_channel(table, cmap, spec: ChannelSpec, idx, t, path: str) -> Channel:
     if spec.kind.startswith("output:"):
         si_units = tuple(_SI[UNITS[u][0]] for u in spec.units)
     meta = {}
+    if spec.kind == "control":
+        meta["interpolation"] = spec.interpolation
     if spec.kind == "pressure" and "ground_altitude_msl" in cmap.meta:
         meta["ground_altitude_msl"] = cmap.meta["ground_altitude_msl"]
     markov = None if spec.markov_sigma is None else np.array(spec.markov_sigma)[:d]
