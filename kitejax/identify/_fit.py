@@ -515,8 +515,11 @@ def _set_up(system, rs: _RecordSet, resolved, links, cfg: _SimConfig, opts) -> _
     """
     adm = system.admissible()
     if adm is not None and not bool(adm):
+        parts = getattr(system, "inadmissible_bodies", lambda: [])()
+        which = "".join(f", body {p.rstrip('.') or 'main'!r}" for p in parts)
         raise ValueError(
-            f"the start values describe an inadmissible {type(system).__name__} (a "
+            f"the start values describe an inadmissible {type(system).__name__}"
+            f"{which} (a "
             f"non-positive mass or inertia, a negative apparent-mass diagonal or a "
             f"total mass matrix that is not positive definite); fix the start values"
         )

@@ -171,23 +171,57 @@ def _choose_transform(spec: ParameterSpec, positive: bool, start: float) -> tupl
     return tr, lo, hi, float(scale)
 
 
-_STATE_ALIAS = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)")
+_STATE_ALIAS = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*)")
+# The grouped names of a rigid body's 13-entry state `[x_N, y_E, z_D, q0..q3, u, v, w,
+# p, q, r]`: the offset of each group's first entry from the quaternion's first entry.
+_BODY_GROUPS = {"position": -3, "v_body": 4, "omega": 7}
 
 
-def _state_aliases(system: AbstractSystem) -> dict[str, int]:
-    """`"y0.<name>"` aliases from the state names (the part before units / spaces)."""
+def _state_aliases(system: AbstractSystem, groups: bool = True) -> dict[str, int]:
+    """`"y0.<name>"` aliases from the state names (the part before units / spaces:
+    `x_N`, `u`, `bp.u`, `tether.slack_impulse`) and, with `groups`, every rigid body's
+    grouped names `<prefix>position[i]`, `<prefix>v_body[i]`, `<prefix>omega[i]`."""
     out = {}
     for i, s in enumerate(system.state_names()):
         m = _STATE_ALIAS.match(s.strip())
         if m:
-            out.setdefault(m.group(1), i)
+            out.setdefault(m.group(1).rstrip("."), i)
+    if groups:
+        for p, qs in system.attitude_slices().items():
+            for g, off in _BODY_GROUPS.items():
+                for j in range(3):
+                    out.setdefault(f"{p}{g}[{j}]", qs.start + off + j)
     return out
+
+
+def _quaternion_entries(system: AbstractSystem) -> dict[int, str]:
+    """State index -> body prefix of every attitude-quaternion entry."""
+    return {
+        i: p
+        for p, qs in system.attitude_slices().items()
+        for i in range(qs.start, qs.stop)
+    }
+
+
+def _attitude_names(system: AbstractSystem) -> list[str]:
+    return [f"y0.{p}attitude[{j}]" for p in system.attitude_slices() for j in range(3)]
+
+
+def _known_initial_names(system: AbstractSystem, n: int) -> str:
+    """The valid initial-state names, for error messages (long lists shortened)."""
+    quats = _quaternion_entries(system)
+    names = _attitude_names(system) + [
+        "y0." + a for a, i in _state_aliases(system).items() if i not in quats
+    ]
+    more = f" ... ({len(names) - 60} more)" if len(names) > 60 else ""
+    return f"{names[:60]}{more} or y0[0]..y0[{n - 1}]"
 
 
 def _parse_y0(name: str, system: AbstractSystem, n: int) -> int | None:
     """The state index of an initial-state name (`"y0[i]"`, `"y0.<state>"`), or None
     for another name. Raw attitude-quaternion entries are refused (their norm and sign
-    are not identifiable): the initial attitude is freed as `"y0.attitude[i]"`."""
+    are not identifiable): the initial attitude is freed as `"y0.attitude[i]"`
+    (`"y0.bp.attitude[i]"` for the body with prefix `bp.`)."""
     i = None
     m = re.fullmatch(r"y0\[(\d+)\]", name)
     if m:
@@ -200,48 +234,65 @@ def _parse_y0(name: str, system: AbstractSystem, n: int) -> int | None:
         aliases = _state_aliases(system)
         key = name[3:]
         if key not in aliases:
-            att = "y0.attitude[0..2], " if system.attitude_slice() is not None else ""
             raise ValueError(
-                f"unknown initial-state name {name!r}; known: {att}"
-                f"{['y0.' + a for a in aliases]} or y0[0]..y0[{n - 1}]"
+                f"unknown initial-state name {name!r}; known: "
+                f"{_known_initial_names(system, n)}"
             )
         i = aliases[key]
-    qs = system.attitude_slice()
-    if i is not None and qs is not None and qs.start <= i < qs.stop:
+    quats = _quaternion_entries(system)
+    if i is not None and i in quats:
+        p = quats[i]
         raise ValueError(
             f"parameter {name!r} is an entry of the attitude quaternion: free the "
-            f"initial attitude as 'y0.attitude[0]', 'y0.attitude[1]', 'y0.attitude[2]' "
-            f"(a rotation from the start attitude about the body axes, rad; the table "
-            f"shows degrees) instead of raw quaternion entries"
+            f"initial attitude as 'y0.{p}attitude[0]', 'y0.{p}attitude[1]', "
+            f"'y0.{p}attitude[2]' (a rotation from the start attitude about the body "
+            f"axes, rad; the table shows degrees) instead of raw quaternion entries"
         )
     return i
 
 
 def _parse_attitude(name: str, system: AbstractSystem) -> int | None:
-    """The axis of an initial-attitude name `"y0.attitude[i]"` (0..2), or None."""
-    m = re.fullmatch(r"y0\.attitude\[(\d+)\]", name)
+    """The index of an initial-attitude name `"y0.<prefix>attitude[i]"` in the
+    record's rotation vector (`3 b + i` for the `b`-th body of
+    `system.attitude_slices()`), or None for another name."""
+    m = re.fullmatch(r"y0\.(.*)attitude\[(\d+)\]", name)
     if not m:
         return None
-    if system.attitude_slice() is None:
+    slices = list(system.attitude_slices())
+    if not slices:
         raise ValueError(
             f"parameter {name!r}: {type(system).__name__} has no attitude quaternion"
         )
-    i = int(m.group(1))
+    prefix = m.group(1)
+    if prefix not in slices:
+        raise ValueError(
+            f"parameter {name!r}: no body with prefix {prefix!r}; the initial "
+            f"attitudes are {_attitude_names(system)}"
+        )
+    i = int(m.group(2))
     if i > 2:
-        raise ValueError(f"parameter {name!r}: the axes are y0.attitude[0..2]")
-    return i
+        raise ValueError(f"parameter {name!r}: the axes are y0.{prefix}attitude[0..2]")
+    return 3 * slices.index(prefix) + i
 
 
 def initial_state_names(system: AbstractSystem) -> list[str]:
     """The free names of the whole initial state: every state entry by its alias
-    (position, velocity, rates, ...) with the attitude quaternion replaced by the
-    three rotation angles `y0.attitude[0..2]`."""
-    qs = system.attitude_slice()
+    (position, velocity, rates, ...) with each attitude quaternion replaced by the
+    three rotation angles `y0.<prefix>attitude[0..2]`. For a system of rigid bodies
+    joined by tethers these are the bodies' states; a tether's own state (a rigid
+    link's slack impulse, a thread's nodes) follows from the bodies' and is freed
+    only by name."""
+    slices = system.attitude_slices()
+    starts = {qs.start: p for p, qs in slices.items()}
+    quats = _quaternion_entries(system)
+    blocks = [range(qs.start - 3, qs.start + 10) for qs in slices.values()]
     out = []
-    for a, i in _state_aliases(system).items():
-        if qs is not None and qs.start <= i < qs.stop:
-            if i == qs.start:
-                out += [f"y0.attitude[{j}]" for j in range(3)]
+    for a, i in _state_aliases(system, groups=False).items():
+        if i in quats:
+            if i in starts:
+                out += [f"y0.{starts[i]}attitude[{j}]" for j in range(3)]
+            continue
+        if blocks and not any(i in b for b in blocks):
             continue
         out.append(f"y0.{a}")
     return out
@@ -325,8 +376,7 @@ def resolve_parameters(
             raise ValueError(
                 f"unknown free parameter {s.name!r}. System parameters: "
                 f"{sorted(sys_refs)}; measurement parameters: {sorted(meas_names)}; "
-                f"initial state: y0[0]..y0[{n - 1}] or "
-                f"{['y0.' + a for a in _state_aliases(system)]}"
+                f"initial state: {_known_initial_names(system, n)}"
             )
     return out
 

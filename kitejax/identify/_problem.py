@@ -35,8 +35,9 @@ class _Root(eqx.Module):
     measurements: tuple[dict, ...]
     y0s: tuple[Array, ...]
     seg_states: tuple[Array, ...]  # per record (segments - 1, n)
-    # per record: (3,) rotation (rad, body axes) of the initial attitude from the
-    # quaternion in y0, or None when the record's initial attitude is not free
+    # per record: (3 B,) rotations (rad, body axes) of the initial attitudes of the B
+    # bodies (`system.attitude_slices()`) from the quaternions in y0, or None when no
+    # initial attitude of the record is free
     attitudes: tuple[Array | None, ...] = ()
 
     def initial_state(self, k: int) -> Array:
@@ -45,9 +46,10 @@ class _Root(eqx.Module):
         att = self.attitudes[k] if self.attitudes else None
         if att is None:
             return y0
-        qs = self.system.attitude_slice()
-        q = quat_multiply(y0[qs], quat_from_rotation_vector(att))
-        return y0.at[qs].set(q)
+        for b, qs in enumerate(self.system.attitude_slices().values()):
+            q = quat_multiply(y0[qs], quat_from_rotation_vector(att[3 * b : 3 * b + 3]))
+            y0 = y0.at[qs].set(q)
+        return y0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -333,7 +335,8 @@ def make_root(system, measurements, y0s, seg_states, attitudes=None) -> _Root:
         y0s=tuple(y0s),
         seg_states=tuple(seg_states),
         attitudes=tuple(
-            jnp.zeros(3) if free else None for free in (attitudes or [False] * len(y0s))
+            jnp.zeros(3 * max(len(system.attitude_slices()), 1)) if free else None
+            for free in (attitudes or [False] * len(y0s))
         ),
     )
     return jax.tree_util.tree_map(

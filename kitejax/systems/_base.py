@@ -119,3 +119,11 @@ class AbstractSystem(eqx.Module):
         sits in the state vector, or None. Fits free the initial attitude as a
         rotation from it (`"y0.attitude[i]"`). Default: None."""
         return None
+
+    def attitude_slices(self) -> dict[str, slice]:
+        """Every rigid body's attitude quaternion in the state vector, by the body's
+        name prefix (`""` for the main body, `"bp."` for a braking parachute), in
+        state order. Fits free each as a rotation (`"y0.<prefix>attitude[i]"`).
+        Default: the one of [`attitude_slice`][], if any."""
+        qs = self.attitude_slice()
+        return {} if qs is None else {"": qs}

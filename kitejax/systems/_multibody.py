@@ -40,6 +40,7 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -75,6 +76,7 @@ __all__ = [
     "Link",
     "TetheredBodies",
     "StepEstimate",
+    "body_admissible",
     "euler321_along",
     "explicit_steps_needed",
 ]
@@ -310,6 +312,17 @@ class TetheredBodies(AbstractSystem):
         for lk in self.links:
             names += list(lk.tether.state_labels(lk.prefix))
         return tuple(names)
+
+    def attitude_slice(self) -> slice | None:
+        """The first body's attitude quaternion (see [`attitude_slices`][])."""
+        return slice(3, 7) if self.bodies else None
+
+    def attitude_slices(self) -> dict[str, slice]:
+        """Every body's attitude quaternion by its prefix (`""`, `"bp."`)."""
+        return {
+            b.prefix: slice(BODY_STATE * k + 3, BODY_STATE * k + 7)
+            for k, b in enumerate(self.bodies)
+        }
 
     def body_state(self, y, k: int):
         """The 13 entries of body `k`."""
@@ -648,6 +661,31 @@ class TetheredBodies(AbstractSystem):
             jnp.stack([-y[BODY_STATE * k + 2] for k in range(len(self.bodies))])
         )
 
+    def parameter_ties(self) -> dict[str, dict[str, float]]:
+        """Every body's apparent-mass preset ties ([`ApparentMass.ties`][]) under the
+        body's prefix: an axisymmetric braking parachute's `bp.lambda_22 ->
+        bp.lambda_22, bp.lambda_33`, `bp.lambda_55 -> bp.lambda_55, bp.lambda_66`,
+        `bp.lambda_26 -> bp.lambda_26, -bp.lambda_35`."""
+        out: dict[str, dict[str, float]] = {}
+        for b in self.bodies:
+            for d, t in b.apparent_mass.ties().items():
+                out[b.prefix + d] = {b.prefix + n: float(c) for n, c in t.items()}
+        return out
+
+    def admissible(self) -> Array | None:
+        """Every body physical ([`body_admissible`][]: positive mass and inertia about
+        its centre of mass, non-negative apparent-mass diagonals, a positive definite
+        total mass matrix); `None` for a bare tether (traceable)."""
+        if not self.bodies:
+            return None
+        oks = [body_admissible(b) for b in self.bodies]
+        return jnp.all(jnp.stack(oks))
+
+    def inadmissible_bodies(self) -> list[str]:
+        """The prefixes (`""` for the main body, `"bp."`) of the bodies whose
+        parameters are not physical ([`body_admissible`][]; concrete values)."""
+        return [b.prefix for b in self.bodies if not bool(body_admissible(b))]
+
     def parameter_refs(self) -> dict[str, ParamRef]:
         refs: dict[str, ParamRef] = {}
         for k, b in enumerate(self.bodies):
@@ -684,6 +722,20 @@ class TetheredBodies(AbstractSystem):
         refs.update(self.wind.parameter_refs(lambda s: s.wind, prefix="wind."))
         refs["g"] = ParamRef(lambda s: s.g)
         return refs
+
+
+def body_admissible(body: Body) -> Array:
+    """Whether one body is physical (a scalar bool array, traceable): positive mass and
+    principal moments of inertia about its centre of mass, non-negative
+    apparent-mass diagonals and a positive definite total mass matrix
+    `M_RB + Lambda` about its koush (the test of `CanopyPayload.admissible`)."""
+    # A test, not a value: no tangents through the eigenvalues (whose derivative is
+    # undefined at repeated ones).
+    sg = jax.lax.stop_gradient
+    M_RB, Lam = sg(body.body.matrix()), sg(body.apparent_mass.matrix())
+    ok = (sg(body.body.mass) > 0) & jnp.all(jnp.diagonal(Lam) >= 0)
+    ok = ok & (jnp.linalg.eigvalsh(sg(body.body.J_cm))[0] > 0)
+    return ok & (jnp.linalg.eigvalsh(M_RB + Lam)[0] > 0)
 
 
 # ------------------------------------------------------------- step budget
