@@ -58,6 +58,10 @@ direction_ned = [0, 0, 1]       # unit direction main koush -> other end (defaul
 other_seed_angles_deg = [0, 0, 0]   # attitude of the second body (default: a trailing
                                     # brake's x axis at the main koush, a payload's
                                     # along direction_ned)
+other_velocity_ned = [0, 19, 5]     # the second body's koush velocity (m/s, NED; or
+                                    # other_v_body in its body axes); default: the main
+                                    # koush's velocity
+other_omega_body = [0, 0, 0]        # its angular velocity (rad/s, its body axes)
 ```
 """
 
@@ -217,6 +221,22 @@ class TetheredCase:
         self.__dict__.update(kw)
 
 
+def _other_motion(ini, vel_main) -> dict:
+    """The second body's velocity and rates from `[initial]`: `other_velocity_ned`
+    (NED) or `other_v_body` (its body axes), default the main koush's velocity;
+    `other_omega_body` (rad/s, its body axes), default zero."""
+    if "other_velocity_ned" in ini and "other_v_body" in ini:
+        raise ini.error("give other_velocity_ned or other_v_body, not both",
+                        "other_v_body")  # fmt: skip
+    kw = {}
+    if "other_v_body" in ini:
+        kw["v_body"] = ini.get_floats("other_v_body", length=3)
+    else:
+        kw["velocity_ned"] = ini.get_floats("other_velocity_ned", vel_main, length=3)
+    kw["omega_body"] = ini.get_floats("other_omega_body", [0.0, 0.0, 0.0], length=3)
+    return kw
+
+
 def _initial(doc: TomlDoc, system: TetheredBodies, L: float, trailing: bool):
     ini = doc.section("initial")
     direction = np.asarray(ini.get_floats("direction_ned", [0.0, 0.0, 1.0], length=3))
@@ -226,18 +246,19 @@ def _initial(doc: TomlDoc, system: TetheredBodies, L: float, trailing: bool):
     direction = direction / np.linalg.norm(direction)
     other = ini.get_floats("other_seed_angles_deg", None, length=3)
     y_main, _ = cio._state(ini)
-    ini.finish()
     vel = quat_to_dcm(y_main[3:7] / jnp.linalg.norm(y_main[3:7])) @ y_main[7:10]
+    motion = _other_motion(ini, np.asarray(vel).tolist())
+    ini.finish()
     p_other = y_main[:3] + L * jnp.asarray(direction)
     if other is not None:
         y_other = canopy_initial_state(p_other, seed_angles=np.deg2rad(other),
-                                       velocity_ned=vel)  # fmt: skip
+                                       **motion)  # fmt: skip
     else:
         # a trailing braking parachute points its x axis (canopy -> koush) at the main
         # koush; a hanging payload points it away from the canopy
         axis = -direction if trailing else direction
         y_other = canopy_initial_state(p_other, euler321=euler321_along(axis),
-                                       velocity_ned=vel)  # fmt: skip
+                                       **motion)  # fmt: skip
     return system.assemble_state([y_main, y_other])
 
 
