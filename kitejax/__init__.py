@@ -104,6 +104,7 @@ from .physics._wind import (
     TabulatedWind,
     wind_vector,
 )
+from .physics._wind_ned import CartesianWind
 
 # bodies, systems, trim
 # isort: split

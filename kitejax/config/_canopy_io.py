@@ -274,6 +274,10 @@ def _wind(doc: TomlDoc):
     if model == "none":
         sec.finish()
         return NoWind()
+    from ._wind_io import cartesian_wind, is_cartesian
+
+    if is_cartesian(sec, model):
+        return cartesian_wind(sec, model, _wrap)
     if model == "constant":
         w = (
             sec.get_float("speed", nonnegative=True),

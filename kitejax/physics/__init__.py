@@ -93,3 +93,4 @@ from ._wind import NoWind as NoWind
 from ._wind import PowerLawWind as PowerLawWind
 from ._wind import TabulatedWind as TabulatedWind
 from ._wind import wind_vector as wind_vector
+from ._wind_ned import CartesianWind as CartesianWind

@@ -44,7 +44,8 @@ def test_default_second_body_moves_with_the_main_koush_without_rotation(kind):
 @pytest.mark.parametrize("kind", list(FILES))
 def test_second_body_velocity_ned_and_rates(kind):
     case, _ = _case(
-        kind, "other_velocity_ned = [1.0, 17.5, 6.0]\nother_omega_body = [0.1, -0.2, 0.3]\n"
+        kind,
+        "other_velocity_ned = [1.0, 17.5, 6.0]\nother_omega_body = [0.1, -0.2, 0.3]\n",
     )
     (_, R0, v0, w0), (_, R1, v1, w1) = _bodies(case)
     np.testing.assert_allclose(R1 @ v1, [1.0, 17.5, 6.0], atol=1e-12)
