@@ -66,18 +66,52 @@ def _reason_name(index: int) -> str:
     return f"result {index}"
 
 
-def _failure_message(index: int, t_end=None, t1=None, num_steps=None) -> str:
+def _failure_message(
+    index: int, t_end=None, t1=None, num_steps=None, budget: str | None = None
+) -> str:
     name = _reason_name(index)
     text = diffrax.RESULTS._index_to_message[index].split("\n")[0].split(". ")[0]
     text = text.rstrip(".")
     where = "" if t_end is None else f" at t = {t_end:.6g} s (t1 = {t1:.6g} s)"
     steps = "" if num_steps is None else f" after {num_steps} steps"
-    hint = _HINTS.get(name)
+    hint = budget if budget is not None else _HINTS.get(name)
     return (
         f"simulate failed{where}{steps}: {name}: {text}"
         + ("" if hint is None else f"; {hint}")
         + ". Pass throw=False to get the partial trajectory with success=False."
     )
+
+
+def _step_budget(system, t0, t1, solver) -> str | None:
+    """For a run out of steps with an explicit solver: how many steps the system's
+    stiffest thread needs ([`explicit_steps_needed`][]), or None (no thread, an
+    implicit solver, traced values)."""
+    if solver is not None and not isinstance(solver, diffrax.AbstractERK):
+        return None
+    from ..systems._multibody import explicit_steps_needed
+
+    est = explicit_steps_needed(system, t0, t1)
+    return None if est is None else est.message
+
+
+def failure_message(traj: Trajectory, system=None, t0=None, t1=None, solver=None):
+    """Why a simulation run with `throw=False` failed, in the words
+    [`SimulationError`][] uses (the reason, the time reached, the steps taken, what
+    to try; for a run out of steps on a stiff thread, how many steps it needs), or
+    None when it succeeded. Concrete values only.
+
+    **Arguments:** the [`Trajectory`][]; the `system`, `t0`, `t1` and `solver` it was
+    simulated with (for the step estimate; optional).
+    """
+    if bool(traj.success):
+        return None
+    i = int(traj.result._value)
+    t_end, n = float(traj.t_end), int(traj.num_steps)
+    budget = None
+    if _reason_name(i) == "max_steps_reached" and system is not None and t0 is not None:
+        budget = _step_budget(system, t0, t1, solver)
+    t1 = t_end if t1 is None else float(t1)
+    return _failure_message(i, t_end, t1, n, budget)
 
 
 class Trajectory(eqx.Module):
@@ -223,7 +257,7 @@ def simulate(
         stop_at_ground,
         jump_ts,
     )
-    return _check(traj, t1) if throw else traj
+    return _check(traj, t1, system, t0, solver) if throw else traj
 
 
 def flagging(kwargs: dict, caller: str) -> dict:
@@ -237,9 +271,10 @@ def flagging(kwargs: dict, caller: str) -> dict:
     return {**kwargs, "throw": False}
 
 
-def _check(traj: Trajectory, t1) -> Trajectory:
-    """Raise if `traj` failed: a `SimulationError` when the values are concrete, an
-    equinox runtime error (per-reason message) when traced (jit, grad, vmap)."""
+def _check(traj: Trajectory, t1, system=None, t0=None, solver=None) -> Trajectory:
+    """Raise if `traj` failed: a `SimulationError` when the values are concrete (for a
+    run out of steps on a stiff thread, with the steps it needs), an equinox runtime
+    error (per-reason message) when traced (jit, grad, vmap)."""
     index = traj.result._value
     if isinstance(index, jax.core.Tracer) or isinstance(traj.success, jax.core.Tracer):
         messages = tuple(_failure_message(i) for i in range(len(diffrax.RESULTS)))
@@ -253,7 +288,7 @@ def _check(traj: Trajectory, t1) -> Trajectory:
         i = int(index)
         t_end, n = float(traj.t_end), int(traj.num_steps)
         raise SimulationError(
-            _failure_message(i, t_end, float(t1), n), _reason_name(i), t_end, n
+            failure_message(traj, system, t0, t1, solver), _reason_name(i), t_end, n
         )
     return traj
 

@@ -9,6 +9,8 @@
 - `kitejax predict LOG --system FILE --fit fit.json [--span T0 T1] [--out DIR]`:
   rebuild the fitted system from `fit.json` and simulate it over a record (the fitted
   one, or a second record) or a span of it: per-channel RMS, R^2, TIC, and a figure.
+  Without `--fit` the system file's own values are simulated (`kitejax.cli._replay`),
+  each channel judged against its stated noise.
 - `kitejax map-template LOG.csv [--out MAP.toml] [--force]`: a commented channel map
   from the CSV header for the user to edit.
 """
@@ -47,11 +49,18 @@ def register(sub) -> None:
     )
 
     pr = sub.add_parser(
-        "predict", help="simulate a fitted system over a record and compare"
+        "predict",
+        help="simulate a fitted system (--fit) or a system file's own values over a "
+        "record and compare",
     )
     pr.add_argument("log", help="flight log (CSV) or virtual drop test folder")
     pr.add_argument("--system", required=True, help="the fit's system file (TOML)")
-    pr.add_argument("--fit", required=True, help="fit.json written by `kitejax fit`")
+    pr.add_argument(
+        "--fit",
+        default=None,
+        help="fit.json written by `kitejax fit` (without it: the system file's own "
+        "values, judged channel by channel against the stated noise)",
+    )
     pr.add_argument("--map", default=None, help="channel map (TOML) for the CSV")
     pr.add_argument(
         "--span",
@@ -109,6 +118,10 @@ def predict_command(args: argparse.Namespace) -> int:
     from ..identify._validate import fitted_from_summary, validate, write_validation
     from ._fit import _controls_from_log, _scenario, _y0_from_log, load_log_arg
 
+    if args.fit is None:
+        from ._replay import replay_command
+
+        return replay_command(args)
     if not os.path.exists(args.fit):
         raise FileNotFoundError(f"--fit: {args.fit!r} not found")
     with open(args.fit) as f:

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
-from ..analysis._simulate import simulate
+from ..analysis._simulate import failure_message, simulate
 from ..logs._flightlog import FlightLog
 from ..systems._base import AbstractSystem
 from ._fitted import fitted_values, record_t0
@@ -122,6 +122,8 @@ class Validation:
       `unit`, `n`, `rms`, `r2`, `tic`.
     - `success`: whether the simulation reached the end of the span.
     - `calibrated`: channels whose fitted calibration (biases, ...) was applied.
+    - `failure`: why the simulation failed (the reason, the time reached, what to
+      try), or None.
     """
 
     log: FlightLog
@@ -132,6 +134,7 @@ class Validation:
     metrics: list[dict]
     success: bool
     calibrated: list[str]
+    failure: str | None = None
 
     def summary(self) -> dict:
         """The content of `validation.json` as a plain dict."""
@@ -140,6 +143,7 @@ class Validation:
             span=list(self.span),
             t_start=self.t_start,
             success=self.success,
+            failure=self.failure,
             calibrated_channels=list(self.calibrated),
             channels=[{k: _f(v) for k, v in m.items()} for m in self.metrics],
         )
@@ -154,7 +158,7 @@ class Validation:
         lines = [
             f"validation on [{self.span[0]:g}, {self.span[1]:g}] s of "
             f"{self.log.source or '<memory>'} (simulated from t = {self.t_start:g} s)"
-            + ("" if self.success else "; SIMULATION FAILED"),
+            + ("" if self.success else f"; {self.failure or 'the simulation failed'}"),
             head,
             "-" * len(head),
         ]
@@ -194,7 +198,7 @@ def _predict(
     out = []
     for m, i, tm in zip(meas, idx, tms, strict=True):
         out.append(jax.vmap(lambda t, y, m=m: m(system, t, y, controls))(tm, traj.ys[i]))
-    return out, traj.success
+    return out, traj
 
 
 def _set_measurement(meas, values: Mapping[str, float]):
@@ -368,7 +372,7 @@ def validate(
     )
     union = np.unique(tm_all)
     idx, tms, ts = _padded_grids(chans, union, float(t0))
-    preds, ok = _predict(
+    preds, traj = _predict(
         system,
         jnp.asarray(y0),
         jnp.asarray(float(t0)),
@@ -383,7 +387,8 @@ def validate(
         atol,
         max_steps,
     )
-    ok = bool(ok)
+    ok = bool(traj.success)
+    failure = failure_message(traj, system, float(t0), float(union[-1]))
     predictions, residuals, metrics = _compare(chans, meas, preds, ok)
     return Validation(
         log=log,
@@ -394,6 +399,7 @@ def validate(
         metrics=metrics,
         success=ok,
         calibrated=calibrated,
+        failure=failure,
     )
 
 
@@ -593,8 +599,10 @@ def write_validation(
     inputs: Mapping[str, Any] | None = None,
     plots: bool = True,
     stem: str = "validation",
+    extra: Mapping[str, Any] | None = None,
 ) -> dict[str, str]:
-    """Write `<stem>.json` (and `<stem>.png`: measured vs predicted per channel).
+    """Write `<stem>.json` (and `<stem>.png`: measured vs predicted per channel);
+    `extra` adds top-level entries to the JSON (e.g. the prediction's adequacy).
 
     **Returns:** mapping label -> path written. Never overwrites one of `inputs`.
     """
@@ -605,6 +613,7 @@ def write_validation(
     ins = [os.fspath(v) for v in (inputs or {}).values() if v is not None]
     check_not_input(paths.values(), ins)
     d = val.summary()
+    d.update(extra or {})
     if inputs:
         d["inputs"] = {k: os.fspath(v) for k, v in inputs.items() if v is not None}
     atomic_write_text(paths["json"], json.dumps(d, indent=1) + "\n")
