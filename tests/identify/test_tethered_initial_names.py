@@ -137,3 +137,40 @@ def test_canopy_kind_unchanged():
     planar = kj.load_system(str(SYSTEMS / "seed001.toml"))
     with pytest.raises(ValueError, match="has no attitude quaternion"):
         resolve_parameters(planar, REC, ["y0.attitude[0]"])
+
+
+def test_attitude_rotation_derivative_against_finite_differences():
+    """The fit's Jacobian column of `y0.bp.attitude[i]` starts at the derivative of
+    the start state: exact (forward mode) against central differences, at zero (the
+    exponential map's special point) and away from it, and zero outside the brake's
+    quaternion."""
+    import jax
+
+    case = kj.load_tethered_case(str(SYSTEMS / "wind_kite.toml"))
+    y0 = jnp.asarray(case.y0)
+    root = make_root(KITE, [{}], [y0], [jnp.zeros((0, y0.size))], [True])
+
+    @jax.jit
+    def start(att):
+        r = root.__class__(
+            system=root.system, measurements=root.measurements, y0s=root.y0s,
+            seg_states=root.seg_states, attitudes=(att,),
+        )  # fmt: skip
+        return r.initial_state(0)
+
+    for a0 in (np.zeros(6), np.array([0.1, -0.2, 0.05, 0.3, 0.2, -0.1])):
+        J = np.asarray(jax.jit(jax.jacfwd(start))(jnp.asarray(a0)))
+        h = 1e-6
+        fd = np.stack(
+            [
+                (np.asarray(start(jnp.asarray(a0 + h * e)))
+                 - np.asarray(start(jnp.asarray(a0 - h * e)))) / (2 * h)
+                for e in np.eye(6)
+            ],
+            axis=1,
+        )  # fmt: skip
+        np.testing.assert_allclose(J, fd, atol=1e-8)
+        assert np.linalg.matrix_rank(J[16:20, 3:]) == 3
+        keep = np.ones(y0.size, dtype=bool)
+        keep[16:20] = False
+        np.testing.assert_array_equal(J[keep, 3:], 0.0)
