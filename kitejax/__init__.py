@@ -357,3 +357,20 @@ from .analysis._imex import RosenbrockW
 from .analysis._interp_adjoint import InterpolatedAdjoint
 
 __version__ = "0.1.0"
+
+# --- drop-test design (Fisher information of a schedule and a sensor set) ---
+# isort: split
+from .identify._design import (
+    DesignProblem,
+    DesignResult,
+    Envelope,
+    Prediction,
+    ScheduleSpace,
+    criterion_value,
+    design_problem,
+    information,
+    optimise_schedule,
+    predicted_uncertainty,
+    prior_draws,
+    sensor_informations,
+)

@@ -73,3 +73,18 @@ from ._validate import write_validation as write_validation
 # -- named weak parameter combinations --
 # isort: split
 from ._uncertainty import weak_combinations as weak_combinations
+
+# -- drop-test design --
+# isort: split
+from ._design import DesignProblem as DesignProblem
+from ._design import DesignResult as DesignResult
+from ._design import Envelope as Envelope
+from ._design import Prediction as Prediction
+from ._design import ScheduleSpace as ScheduleSpace
+from ._design import criterion_value as criterion_value
+from ._design import design_problem as design_problem
+from ._design import information as information
+from ._design import optimise_schedule as optimise_schedule
+from ._design import predicted_uncertainty as predicted_uncertainty
+from ._design import prior_draws as prior_draws
+from ._design import sensor_informations as sensor_informations
