@@ -89,6 +89,7 @@ nav:
       - Descent checks and honest spreads: guides/descent-checks.md
       - Simulating: guides/simulate.md
       - Fast ensembles and gradients: guides/ensembles.md
+      - Designing a drop test: guides/design.md
   - Flight logs:
       - Logs and channel maps: logs/index.md
       - Load-time checks: logs/checks.md

@@ -169,6 +169,9 @@ def _build_parser() -> argparse.ArgumentParser:
     md.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
     md.add_argument("--sensors", default=None, help="sensor configuration (TOML)")
     _add_force(md)
+    from ._design import add_design_parser
+
+    _add_force(add_design_parser(sub))
     _add_study_parsers(sub)
 
     # -- practice verbs and options (kitejax.cli._practice), compilation cache --
@@ -226,6 +229,10 @@ def _out_folder(args: argparse.Namespace) -> str | None:
         from ._fit import _default_out
 
         return _default_out(args, args.log if isinstance(args.log, list) else [args.log])
+    if command == "design" and args.out is None:
+        from ._design import _default_out as design_out
+
+        return design_out(args)
     if command == "predict" and args.out is None:
         stem = os.path.splitext(os.path.basename(os.path.normpath(args.log)))[0]
         return os.path.join("out", f"predict_{stem}")
@@ -257,6 +264,10 @@ def _run(args: argparse.Namespace) -> int:
         from ._virtual import make_drop_command
 
         return int(make_drop_command(args) or 0)
+    if args.command == "design":
+        from ._design import design_command
+
+        return int(design_command(args) or 0)
     if args.command in STUDY_COMMANDS:
         module, func = STUDY_COMMANDS[args.command].split(":")
         return int(getattr(importlib.import_module(module), func)(args) or 0)

@@ -30,6 +30,7 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
                  "*_history.png"),
     "montecarlo": ("members.csv", "summary.json", "footprint.png", "histograms.png"),
     "sensitivity": ("sensitivity.json", "tornado.png", "sobol.png"),
+    "design": ("controls.toml", "schedule.png", "design.json"),
 }  # fmt: skip
 
 

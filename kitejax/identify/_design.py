@@ -445,6 +445,7 @@ def design_problem(
         )
     values = np.abs(np.asarray(system.get_parameters(names), float))
     env = Envelope() if envelope is None else envelope
+    _check_envelope_keys(system, y0, sorted({k for _, k, _, _ in env.limits()}))
     every = max(1, int(round(grid.shape[0] / max(t1 * envelope_rate, 1.0))))
     return DesignProblem(
         system=system,
@@ -542,10 +543,11 @@ def information(problem: DesignProblem, controls, values=None) -> jax.Array:
 
 def sensor_informations(problem: DesignProblem, controls, values=None) -> list:
     """Per sensor of the problem its Fisher information (p, p) (sensors with
-    independent noise add up)."""
+    independent noise add up), for concrete `controls` (compiled once per problem)."""
     if values is None:
         values = problem.system.get_parameters(problem.names)
-    _, Js = _sensitivities(problem, controls, jnp.asarray(values))
+    controls = _padded(controls, problem.t1)
+    _, Js = _sensitivities_jit(problem)(controls, jnp.asarray(values))
     return [J.T @ J for J in Js]
 
 
@@ -618,7 +620,6 @@ def _margins(problem: DesignProblem, system, ys, controls) -> dict[str, float]:
     if not lims:
         return {}
     keys = sorted({k for _, k, _, _ in lims})
-    _check_envelope_keys(system, problem, keys, controls)
     grid = jnp.asarray(problem.grid)
     vals = _envelope_values(system, grid, ys, controls, keys)
     return {name: float(jnp.min(-sign * (vals[k] - lim))) for name, k, sign, lim in lims}
