@@ -65,15 +65,41 @@ def add_design_parser(sub) -> argparse.ArgumentParser:
     d.add_argument("--draws", type=int, default=0, help="prior draws (robust design)")
     d.add_argument("--spread", type=float, default=0.1, help="prior relative spread")
     d.add_argument("--seed", type=int, default=0, help="seed of the prior draws")
-    d.add_argument("--delta-limits", type=float, nargs=2, default=(0.0, 0.5))
-    d.add_argument("--delta-delta-limits", type=float, nargs=2, default=(-0.15, 0.15))
-    d.add_argument("--delta-rate", type=float, default=0.6, help="per second")
-    d.add_argument("--delta-delta-rate", type=float, default=0.3, help="per second")
+    d.add_argument(
+        "--delta-limits",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.5),
+        metavar=("MIN", "MAX"),
+        help="brake amplitude limits",
+    )
+    d.add_argument(
+        "--delta-delta-limits",
+        type=float,
+        nargs=2,
+        default=(-0.15, 0.15),
+        metavar=("MIN", "MAX"),
+        help="steering amplitude limits",
+    )
+    d.add_argument(
+        "--delta-rate", type=float, default=0.6, help="largest brake rate (per second)"
+    )
+    d.add_argument("--delta-delta-rate", type=float, default=0.3,
+                   help="largest steering rate (per second)")  # fmt: skip
     d.add_argument("--min-altitude", type=float, default=50.0, help="m above ground")
-    d.add_argument("--airspeed", type=float, nargs=2, default=None, help="min max m/s")
-    d.add_argument("--alpha", type=float, nargs=2, default=None, help="alpha1 deg")
+    d.add_argument(
+        "--airspeed",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("MIN", "MAX"),
+        help="airspeed limits (m/s)",
+    )
+    d.add_argument("--alpha", type=float, nargs=2, default=None,
+                   metavar=("MIN", "MAX"), help="alpha1 limits (deg)")  # fmt: skip
     d.add_argument("--bank", type=float, default=None, help="largest |roll| deg")
-    d.add_argument("--tension", type=float, nargs=2, default=None, help="min max N")
+    d.add_argument("--tension", type=float, nargs=2, default=None,
+                   metavar=("MIN", "MAX"), help="tether tension limits (N)")  # fmt: skip
     d.add_argument("--candidates", default=None, help="candidate sensors (TOML)")
     d.add_argument("--cost", nargs="+", default=(), help="NAME=COST per candidate")
     d.add_argument("--budget", type=float, default=None, help="sensor budget")

@@ -473,28 +473,42 @@ def _system_at(problem: DesignProblem, values) -> AbstractSystem:
     return problem.system.with_parameters(names, jnp.stack(vals))
 
 
+# classical RK4 as four stages of one form, `k_i = f(t + a_i h, y + a_i h k_{i-1})`,
+# `y + h sum_i b_i k_i`: a `lax.scan` over the stages traces the vector field once
+# (a quarter of the program to compile, and to differentiate twice)
+_RK4_A = (0.0, 0.5, 0.5, 1.0)
+_RK4_B = (1.0 / 6.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 6.0)
+
+
 def _rk4(system, y0, grid, substeps: int, controls):
     """States (G, n) at the grid times: `substeps` classical RK4 steps per interval
-    (one `lax.scan`, each step rematerialised in reverse mode)."""
+    (one `lax.scan`, each interval rematerialised in reverse mode)."""
     field = system.prepare()
     dts = jnp.diff(grid) / substeps
+    coeffs = (jnp.asarray(_RK4_A, y0.dtype), jnp.asarray(_RK4_B, y0.dtype))
 
-    def f(t, y):
-        return field.vector_field(t, y, controls)
+    def rk4_step(y, t, h):
+        def stage(carry, ab):
+            k_prev, acc = carry
+            a, b = ab
+            k = field.vector_field(t + a * h, y + (a * h) * k_prev, controls)
+            return (k, acc + b * k), None
+
+        zero = jnp.zeros_like(y)
+        (_, acc), _ = jax.lax.scan(stage, (zero, zero), coeffs)
+        return y + h * acc
 
     @jax.checkpoint
-    def step(y, inp):
+    def interval(y, inp):
         t, h = inp
-        for _ in range(substeps):
-            k1 = f(t, y)
-            k2 = f(t + 0.5 * h, y + 0.5 * h * k1)
-            k3 = f(t + 0.5 * h, y + 0.5 * h * k2)
-            k4 = f(t + h, y + h * k3)
-            y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            t = t + h
+
+        def sub(j, y):
+            return rk4_step(y, t + j * h, h)
+
+        y = jax.lax.fori_loop(0, substeps, sub, y) if substeps > 1 else sub(0, y)
         return y, y
 
-    _, ys = jax.lax.scan(step, y0, (grid[:-1], dts))
+    _, ys = jax.lax.scan(interval, y0, (grid[:-1], dts))
     return jnp.concatenate([y0[None, :], ys], axis=0)
 
 
