@@ -639,8 +639,10 @@ def _margins(problem: DesignProblem, system, ys, controls) -> dict[str, float]:
     return {name: float(jnp.min(-sign * (vals[k] - lim))) for name, k, sign, lim in lims}
 
 
-def _check_envelope_keys(system, problem, keys, controls) -> None:
-    shape = jax.eval_shape(lambda: system.outputs(0.0, jnp.asarray(problem.y0), controls))
+def _check_envelope_keys(system, y0, keys) -> None:
+    if not keys:
+        return
+    shape = jax.eval_shape(lambda: system.outputs(0.0, jnp.asarray(y0), None))
     have = set(shape) | {"bank"}
     missing = [k for k in keys if k not in have]
     if missing:
