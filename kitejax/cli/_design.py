@@ -213,13 +213,15 @@ def _plot(path, res, reference, t1: float) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    import jax
+
     ts = np.linspace(0.0, t1, 801)
-    des = np.stack([np.asarray(res.controls(t)) for t in ts])
+    des = np.asarray(jax.vmap(res.controls)(ts))
     fig, ax = plt.subplots(3, 1, figsize=(8, 8))
     for k, label in enumerate(("delta", "deltaDelta")):
         ax[k].plot(ts, des[:, k], label="designed")
         if reference is not None:
-            ref = np.stack([np.asarray(reference(t)) for t in ts])
+            ref = np.asarray(jax.vmap(reference)(ts))
             ax[k].plot(ts, ref[:, k], "--", label="reference")
         ax[k].set_ylabel(label)
         ax[k].grid(alpha=0.3)

@@ -132,7 +132,7 @@ def test_schedule_limits_hold_by_construction():
         u = jnp.asarray(rng.normal(0.0, scale, (2, 10)))
         c = space.controls(u)
         ts = np.linspace(-1.0, 11.0, 2401)
-        v = np.stack([np.asarray(c(t)) for t in ts])
+        v = np.asarray(jax.vmap(c)(jnp.asarray(ts)))
         assert v[:, 0].min() >= 0.0 and v[:, 0].max() <= 0.4
         assert v[:, 1].min() >= -0.1 and v[:, 1].max() <= 0.1
         rate = np.abs(np.diff(v, axis=0)) / np.diff(ts)[:, None]
@@ -179,7 +179,7 @@ def test_designed_schedule_flown_again_honours_limits_and_envelope(setup):
     m = res.designed.margins
     assert m["bank"] == pytest.approx(math.radians(25.0) - bank.max(), abs=2e-3)
     assert m["airspeed max"] == pytest.approx(25.0 - v.max(), abs=2e-2)
-    u_vals = np.stack([np.asarray(res.controls(t)) for t in ts])
+    u_vals = np.asarray(jax.vmap(res.controls)(jnp.asarray(ts)))
     assert u_vals[:, 0].min() >= 0.0 and u_vals[:, 0].max() <= 0.5
     assert np.abs(u_vals[:, 1]).max() <= 0.1
     rate = np.abs(np.diff(u_vals, axis=0)) / np.diff(ts)[:, None]
