@@ -374,3 +374,4 @@ from .identify._design import (
     prior_draws,
     sensor_informations,
 )
+from .identify._design_sensors import SensorChoice, choose_sensors, sensor_table

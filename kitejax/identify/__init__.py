@@ -88,3 +88,6 @@ from ._design import optimise_schedule as optimise_schedule
 from ._design import predicted_uncertainty as predicted_uncertainty
 from ._design import prior_draws as prior_draws
 from ._design import sensor_informations as sensor_informations
+from ._design_sensors import SensorChoice as SensorChoice
+from ._design_sensors import choose_sensors as choose_sensors
+from ._design_sensors import sensor_table as sensor_table

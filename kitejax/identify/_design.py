@@ -423,7 +423,6 @@ def design_problem(
             )
         ch = _dummy_channel(spec, st / _GRID, suite.ground_altitude_msl)
         meas = measurement_for(ch, system, ground_altitude_msl=suite.ground_altitude_msl)
-        ch = dataclasses.replace(ch, sigma=np.asarray(spec.sigma, float))
         white = None
         if spec.markov_sigma and any(spec.markov_sigma):
             noise = SimpleNamespace(
