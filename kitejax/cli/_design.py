@@ -208,12 +208,11 @@ def _combination_lines(pred, label: str) -> list[str]:
 
 
 def _plot(path, res, reference, t1: float) -> None:
+    import jax
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    import jax
 
     ts = np.linspace(0.0, t1, 801)
     des = np.asarray(jax.vmap(res.controls)(ts))
