@@ -199,7 +199,8 @@ SEED_KW = dict(
 
 
 def seed_reference(v, delta, dd):
-    """The paper's printed polynomials, written out independently (docs/model/aerodynamics.md)."""
+    """The paper's printed polynomials, written out independently
+    (docs/model/aerodynamics.md)."""
     a = np.arctan2(np.hypot(v[1], v[2]), v[0])
     b = np.arctan(v[2] / v[1])
     Cx = sum(CX[i, k] * a**i * delta**k for i in range(4) for k in range(4)) + 0.35 * b**2

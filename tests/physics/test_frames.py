@@ -217,7 +217,8 @@ def test_theta_swings_axis_in_glide_plane():
 
 
 def seed_direction_cosines(theta, gamma, phi):
-    """The paper's a_ij as printed, with its misprints corrected (docs/model/frames.md)."""
+    """The paper's a_ij as printed, with its misprints corrected
+    (docs/model/frames.md)."""
     ct, stt = np.cos(theta), np.sin(theta)
     cg, sg = np.cos(gamma), np.sin(gamma)
     cp, sp = np.cos(phi), np.sin(phi)
