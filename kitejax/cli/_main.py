@@ -22,6 +22,7 @@ import contextlib
 import importlib
 import os
 import sys
+import textwrap
 import warnings
 
 __all__ = ["main"]
@@ -38,6 +39,80 @@ CLI_MODULES: dict[str, str] = {
     "point-mass-descent": "kitejax.cli._descent",
     "ground-kite": "kitejax.cli._groundkite",  # -kite
 }
+
+
+# Examples in each verb's --help (runnable from a clone: the files under data/).
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "stability": (
+        "kitejax stability data/systems/seed001.toml",
+        "kitejax stability data/systems/axisym_canopy_48kg.toml --json",
+    ),
+    "trim": (
+        "kitejax trim data/systems/seed001_dimensional.toml",
+        "kitejax trim data/systems/canopy_payload.toml --json",
+    ),
+    "simulate": (
+        "kitejax simulate data/systems/seed001_dimensional.toml --out out/seed001",
+        "kitejax simulate data/systems/wind_kite.toml --t1 5 --out out/wind_kite",
+    ),
+    "fit": (
+        "kitejax fit data/virtual/descent_drop --system "
+        "data/virtual/descent_drop/design.toml --out out/descent_fit --html",
+        "kitejax fit data/virtual/planar_seed001 --system "
+        "data/virtual/planar_seed001/system.toml --free dCN_dalpha I_a "
+        "'omega.bias[0]' --out out/planar_fit",
+        "kitejax fit data/flights/prometheus-2022/"
+        "2022-06-24-serial-6583-flight-0003-TeleMega.csv --system "
+        "data/systems/prometheus_descent.toml --map "
+        "data/systems/telemega_prometheus.map.toml --out out/prometheus",
+    ),
+    "make-drop": (
+        "kitejax make-drop data/systems/descent_drop.toml --out out/my_drop --seed 3 "
+        "--sensors data/virtual/sources/descent_drop.toml",
+    ),
+    "predict": (
+        "kitejax predict data/virtual/descent_drop --system "
+        "data/virtual/descent_drop/design.toml --fit out/descent_fit/fit.json "
+        "--out out/descent_predict",
+    ),
+    "map-template": (
+        "kitejax map-template data/flights/prometheus-2022/"
+        "2022-06-24-serial-6583-flight-0003-TeleMega.csv --out out/telemega.map.toml",
+    ),
+    "montecarlo": (
+        "kitejax montecarlo data/systems/canopy_payload_mc.toml --samples 1000 "
+        "--out out/mc",
+    ),
+    "sensitivity": (
+        "kitejax sensitivity data/systems/canopy_payload_mc.toml --out out/sensitivity",
+    ),
+}
+
+# The exit codes every verb uses (docs/cli/exit-codes.md); 3 is the fit's alone.
+EXIT_CODES: tuple[tuple[int, str], ...] = (
+    (0, "success"),
+    (1, "a fit that did not converge, or a simulation that failed"),
+    (2, "bad input, or an error reading or writing a file (one line on stderr)"),
+    (3, "the fit converged but its model does not explain the data (a misfit); "
+     "--allow-misfit turns it into 0"),
+    (130, "interrupted (Ctrl-C)"),
+)  # fmt: skip
+_CODES_OF = {"fit": (0, 1, 2, 3, 130), "params": (0, 2, 130)}
+
+
+def epilog(examples: tuple[str, ...], verb: str | None) -> str:
+    """The end of a `--help`: the examples and the exit codes of the verb (of every
+    verb for the program's own `--help`)."""
+    every = tuple(c for c, _ in EXIT_CODES)
+    codes = every if verb is None else _CODES_OF.get(verb, (0, 1, 2, 130))
+    lines = ["examples:", *(f"  {e}" for e in examples), "", "exit codes:"]
+    for c, text in EXIT_CODES:
+        if c in codes:
+            text = f"(fit) {text}" if verb is None and c == 3 else text
+            lines += textwrap.wrap(
+                text, 79, initial_indent=f"  {c:<4} ", subsequent_indent=" " * 7
+            )
+    return "\n".join(lines)
 
 
 def _system_command(command: str, args: argparse.Namespace) -> int:
@@ -62,6 +137,21 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="kitejax",
         description="Simulate parachute systems and identify their aerodynamics "
         "and apparent masses from flight logs.",
+        epilog=epilog(
+            (
+                "kitejax --version",
+                "kitejax params data/systems/seed001.toml",
+                "kitejax stability data/systems/seed001.toml",
+                "kitejax fit --help",
+            ),
+            None,
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="print the versions of kitejax, JAX and diffrax and exit",
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -177,9 +267,45 @@ def _build_parser() -> argparse.ArgumentParser:
 
     register(sub)
     _add_force(sub.choices["predict"])
-    for sp in sub.choices.values():
+    from ._params import add_params_parser
+
+    add_params_parser(sub, epilog)
+    for name, sp in sub.choices.items():
         add_cache_arguments(sp)
+        if name in EXAMPLES:
+            sp.epilog = epilog(EXAMPLES[name], name)
+            sp.formatter_class = argparse.RawDescriptionHelpFormatter
     return p
+
+
+class _VersionAction(argparse.Action):
+    """`kitejax --version`: the installed versions, read from the package metadata
+    (nothing numerical is imported)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, **kwargs):
+        super().__init__(
+            option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs
+        )
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
+def version_text() -> str:
+    """`kitejax X.Y.Z` and, on a second line, the versions of JAX and diffrax."""
+    from importlib import metadata
+
+    from .. import __version__
+
+    def installed(name: str, fallback: str = "not installed") -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return fallback
+
+    deps = ", ".join(f"{n} {installed(n)}" for n in ("jax", "jaxlib", "diffrax"))
+    return f"kitejax {installed('kitejax', __version__)}\n{deps}"
 
 
 def _add_force(p: argparse.ArgumentParser) -> None:
@@ -257,6 +383,10 @@ def _run(args: argparse.Namespace) -> int:
         from ._virtual import make_drop_command
 
         return int(make_drop_command(args) or 0)
+    if args.command == "params":
+        from ._params import params_command
+
+        return int(params_command(args) or 0)
     if args.command in STUDY_COMMANDS:
         module, func = STUDY_COMMANDS[args.command].split(":")
         return int(getattr(importlib.import_module(module), func)(args) or 0)
@@ -311,12 +441,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    args = _build_parser().parse_args(argv)  # `--version` answers here, without JAX
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from .._atomic import guard_outputs
-
-    args = _build_parser().parse_args(argv)
     from ._cache import configure_cache
 
     guard = (
