@@ -721,6 +721,8 @@ def fit_command(args: argparse.Namespace) -> int:
                                            plots=not args.no_plot))  # fmt: skip
     paths.update(after_fit(result, args, truths, held, out, inputs))
     _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
+    if getattr(args, "html", False):
+        paths["report"] = _html_after_fit(args, paths["fit.json"], out, system)
     print(f"wrote {', '.join(sorted(paths.values()))}")
     descent_misfit = descent is not None and descent.get("status") == "misfit"
     allow = bool(getattr(args, "allow_misfit", False))
@@ -817,3 +819,45 @@ def _profile_after_fit(result, args, truths, fit_json, ties, table) -> None:
         summary = json.load(f)
     summary["profile"] = out
     atomic_write_text(fit_json, json.dumps(summary, indent=1) + "\n")
+
+
+# -- --html: the self-contained report -------------------------------------------
+def _command_text(args: argparse.Namespace) -> str | None:
+    import shlex
+
+    argv = getattr(args, "command_line", None)
+    return shlex.join(argv) if argv else None
+
+
+def _html_after_fit(args, fit_json: str, out: str, system) -> str:
+    """Keep the command line in `fit.json` (so that `kitejax report` can rebuild
+    the page) and write `report.html`; returns its path."""
+    import json
+
+    from .._atomic import atomic_write_text
+    from ..identify._html import write_html_report
+
+    command = _command_text(args)
+    with open(fit_json) as f:
+        summary = json.load(f)
+    summary["command"] = command
+    atomic_write_text(fit_json, json.dumps(summary, indent=1) + "\n")
+    return write_html_report(out, command=command, system=system)
+
+
+def report_command(args: argparse.Namespace) -> int:
+    """Run `kitejax report OUTDIR [--html]`: `report.html` from a fit folder."""
+    import json
+
+    from ..identify._html import write_html_report
+
+    path = os.path.join(args.out, "fit.json")
+    if not os.path.isfile(path):
+        raise ValueError(f"{args.out}: no fit.json here (not a kitejax fit folder)")
+    with open(path) as f:
+        try:
+            command = json.load(f).get("command")
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+    print(f"wrote {write_html_report(args.out, command=command)}")
+    return 0

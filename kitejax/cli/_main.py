@@ -86,6 +86,7 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "sensitivity": (
         "kitejax sensitivity data/systems/canopy_payload_mc.toml --out out/sensitivity",
     ),
+    "report": ("kitejax report out/descent_fit --html",),
 }
 
 # The exit codes every verb uses (docs/cli/exit-codes.md); 3 is the fit's alone.
@@ -242,6 +243,12 @@ def _build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
     fi.add_argument(
+        "--html",
+        action="store_true",
+        help="also write report.html: one self-contained page with the parameter "
+        "table, convergence, identifiability, channel statistics and the figures",
+    )
+    fi.add_argument(
         "--allow-misfit",
         action="store_true",
         help="exit 0 (not 3) when the fit converged but the model does not explain "
@@ -270,6 +277,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from ._params import add_params_parser
 
     add_params_parser(sub, epilog)
+    _add_report_parser(sub)
     for name, sp in sub.choices.items():
         add_cache_arguments(sp)
         if name in EXAMPLES:
@@ -337,6 +345,22 @@ def _add_study_parsers(sub) -> None:
     _add_force(se)
 
 
+def _add_report_parser(sub) -> None:
+    rp = sub.add_parser(
+        "report",
+        help="write the HTML report of an existing fit folder",
+        description="Build report.html from what `kitejax fit` wrote into its output\n"
+        "folder (fit.json, recovery.json, validation*.json, descent.json, the PNGs).",
+    )
+    rp.add_argument("out", metavar="OUTDIR", help="the fit's output folder")
+    rp.add_argument(
+        "--html",
+        action="store_true",
+        help="write report.html (the one format; the default)",
+    )
+    _add_force(rp)
+
+
 STUDY_COMMANDS = {
     "montecarlo": "kitejax.cli._montecarlo:montecarlo_command",
     "sensitivity": "kitejax.cli._sensitivity:sensitivity_command",
@@ -383,6 +407,10 @@ def _run(args: argparse.Namespace) -> int:
         from ._virtual import make_drop_command
 
         return int(make_drop_command(args) or 0)
+    if args.command == "report":
+        from ._fit import report_command
+
+        return int(report_command(args) or 0)
     if args.command == "params":
         from ._params import params_command
 
@@ -442,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     args = _build_parser().parse_args(argv)  # `--version` answers here, without JAX
+    args.command_line = ["kitejax", *(sys.argv[1:] if argv is None else argv)]
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -23,7 +23,8 @@ BEST_ITERATE = "best-iterate.json"
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "fit": ("fit.json", "fit*.png", "residuals*.png", "autocorr*.png",
             "correlation.png", "recovery.json", "validation*.json", "validation*.png",
-            "descent.json", "descent.png", BEST_ITERATE),
+            "descent.json", "descent.png", "report.html", BEST_ITERATE),
+    "report": ("report.html",),
     "predict": ("validation*.json", "validation*.png"),
     "make-drop": ("log.csv", "map.toml", "truth.json", "system.toml", "README.md"),
     "simulate": ("trajectory.csv", "summary.json", "trajectory.png", "*_history.csv",

@@ -15,7 +15,13 @@ from ..systems._base import AbstractSystem
 from ..systems._parameter_info import ParameterEntry, parameter_table
 from ._parameters import _state_aliases
 
-__all__ = ["FreeNames", "InitialStateEntry", "MEASUREMENT_NAMES", "free_names"]
+__all__ = [
+    "FreeNames",
+    "InitialStateEntry",
+    "MEASUREMENT_NAMES",
+    "free_names",
+    "state_units",
+]
 
 #: The measurement parameters a fit can free, per channel of the log (the
 #: channel's name replaces `<channel>`).
@@ -87,6 +93,16 @@ def initial_state_entries(system: AbstractSystem) -> list[InitialStateEntry]:
         if prefix and leaf in _STATE_TEXT:
             text = f"{prefix}: {text}"
         out.append(InitialStateEntry(name, unit, f"initial {text}"))
+    return out
+
+
+def state_units(system: AbstractSystem) -> dict[str, str]:
+    """The unit of every initial-state name a fit accepts, `"y0[i]"` and
+    `"y0.<state>"` alike."""
+    out = {}
+    for i, label in enumerate(system.state_names()):
+        out[f"y0[{i}]"] = _LABEL.match(label.strip())["unit"] or "1"
+    out.update({s.name: s.unit for s in initial_state_entries(system)})
     return out
 
 
