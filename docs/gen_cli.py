@@ -92,6 +92,8 @@ def cli_reference() -> str:
     """The command-line reference as markdown, from the `kitejax` parser."""
     parser = _parser()
     out = [f"```text\n{_usage(parser)}\n```", ""]
+    if parser.epilog:
+        out += [f"```text\n{parser.epilog}\n```", ""]
     for name, sub in _subparsers(parser).items():
         out += [f"### `kitejax {name}`", ""]
         summary = _help_of(parser, name)
@@ -105,6 +107,8 @@ def cli_reference() -> str:
             out += ["| argument | meaning |", "|---|---|"]
             out += [_option_row(a) for a in rows]
             out.append("")
+        if sub.epilog:  # the examples and exit codes of its --help
+            out += [f"```text\n{sub.epilog}\n```", ""]
     return "\n".join(out)
 
 

@@ -32,12 +32,12 @@ REPORT_NAME = "report.html"
 
 # Known figures, in the order the report shows them, with their captions.
 _FIGURES = (
-    ("fit", "Measured (grey) and simulated (blue) channels"),
+    ("fit", "Measured and simulated channels"),
     ("residuals", "Residuals: measured minus simulated"),
-    ("autocorr", "Residual autocorrelation (grey band: white noise, 95 %)"),
+    ("autocorr", "Residual autocorrelation against the white-noise band"),
     ("correlation", "Correlation of the estimates"),
     ("validation", "Held-out span: measured and predicted"),
-    ("descent", "Descent: altitude, rate and the fitted drag areas"),
+    ("descent", "Descent: the record and the fitted phases"),
 )
 
 _CSS = """
@@ -402,7 +402,7 @@ def _adequacy(summary: Mapping) -> str:
                 _num(c.get("sigma_stated"), ".3g"),
                 _num(c.get("sigma_fit"), ".3g"),
                 _num(c.get("ratio"), ".3g"),
-                _num(c.get("r2"), ".4g"),
+                _num(c.get("r2"), ".4f"),
                 _num(c.get("tic"), ".2g"),
                 _num(c.get("lag1"), "+.2f"),
                 f"{_num(c.get('q'), '.3g')} / {_num(c.get('q_99'), '.3g')}",
@@ -446,7 +446,7 @@ def _validation(out_dir: str, names: Sequence[str]) -> str:
                     [
                         _e(c.get("channel", "")) + " " + _e(c.get("component", "")),
                         _num(c.get("rms"), ".3g"),
-                        _num(c.get("r2"), ".4g"),
+                        _num(c.get("r2"), ".4f"),
                         _num(c.get("tic"), ".2g"),
                     ]
                 )

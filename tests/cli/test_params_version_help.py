@@ -117,6 +117,8 @@ def _verbs() -> dict[str, argparse.ArgumentParser]:
 def test_every_verb_has_examples_and_its_exit_codes():
     verbs = _verbs()
     assert set(verbs) == set(EXAMPLES) | {"params"}
+    top = _build_parser().format_help()
+    assert "kitejax --version" in top and "\n  3    (fit)" in top
     for name, sp in verbs.items():
         help_text = sp.format_help()
         assert "examples:\n  kitejax " + name in help_text, name
@@ -127,19 +129,22 @@ def test_every_verb_has_examples_and_its_exit_codes():
 
 
 def _examples() -> list[str]:
-    verbs = _verbs()
+    """Every example of every --help, the program's own included."""
     out = []
-    for sp in verbs.values():
+    for sp in [_build_parser(), *_verbs().values()]:
         block = sp.epilog.split("examples:\n")[1].split("\n\n")[0]
         out += [line.strip() for line in block.splitlines()]
     return out
 
 
 @pytest.mark.parametrize("example", _examples())
-def test_every_example_parses_and_names_bundled_files(example):
+def test_every_example_parses_and_names_bundled_files(example, capsys):
     argv = shlex.split(example)
     assert argv[0] == "kitejax"
-    _build_parser().parse_args(argv[1:])  # argparse exits on a bad option
+    try:
+        _build_parser().parse_args(argv[1:])  # argparse exits 2 on a bad option
+    except SystemExit as e:  # --help, --version: printed, exit 0
+        assert e.code == 0, capsys.readouterr().err
     for token in argv[1:]:
         if token.startswith("data/"):
             assert (ROOT / token).exists(), token
@@ -147,7 +152,7 @@ def test_every_example_parses_and_names_bundled_files(example):
 
 @pytest.mark.parametrize(
     "example",
-    [e for e in _examples() if e.split()[1] == "params"]
+    [e for e in _examples() if e.split()[1] in ("params", "--version")]
     + ["kitejax stability data/systems/seed001.toml"],
 )
 def test_cheap_examples_run(example, capsys, monkeypatch):
