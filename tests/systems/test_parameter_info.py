@@ -124,3 +124,38 @@ def test_initial_state_names_are_the_ones_a_fit_accepts():
                 label = system.state_names()[idx]
                 assert re.match(r"[\w.]+", label)
                 assert s.unit == "1" or f"({s.unit})" in label, (s, label)
+
+
+def _edited(tmp_path, source, old, new):
+    text = (ROOT / source).read_text()
+    assert old in text, old
+    path = tmp_path / pathlib.Path(source).name
+    path.write_text(text.replace(old, new, 1))
+    return _load(path)[1]
+
+
+@pytest.mark.parametrize(
+    "source, old, new, expect",
+    [
+        ("data/systems/descent_drop.toml",
+         'model = "isa"\nh_ground_msl = 600.0',
+         'model = "constant"\nrho = 1.1', {"rho": "kg/m^3"}),
+        ("data/systems/descent_drop.toml",
+         'model = "constant"\nspeed = 5.0\ndirection_deg = 240.0',
+         'model = "log"\nspeed_ref = 6.0\nh_ref = 10.0\nz0 = 0.03\n'
+         'direction_deg = 240.0',
+         {"wind.z0": "m", "wind.speed_ref": "m/s", "wind.h_ref": "m"}),
+        ("data/systems/ground_kite_kitepower.toml", '[reel]\nkind = "fixed"',
+         '[reel]\nkind = "schedule"\nts = [0.0, 5.0, 10.0]\nspeed = [0.0, 2.0, 2.0]',
+         {"tether.reel_speed[0]": "m/s", "tether.reel_speed[2]": "m/s"}),
+        ("data/systems/ground_kite_kitepower.toml", '[reel]\nkind = "fixed"',
+         '[reel]\nkind = "series"\nts = [0.0, 0.1, 0.2]\n'
+         'length = [223.4, 223.6, 223.8]',
+         {"tether.reel_length[1]": "m"}),
+    ],
+)  # fmt: skip
+def test_model_variants_are_described(tmp_path, source, old, new, expect):
+    system = _edited(tmp_path, source, old, new)
+    table = {e.name: e for e in parameter_table(system)}  # raises if one is not
+    for name, unit in expect.items():
+        assert table[name].unit == unit and table[name].meaning, name
