@@ -3,8 +3,7 @@ down the layers, and the module import graph has no cycle.
 
 Layers, bottom to top: the private helper modules directly under `kitejax/`
 (`_custom_types`, `_atomic`, `_toml`, `_params`) -> physics -> systems -> analysis ->
-config -> logs -> identify -> cli; `kitejax/_api.py` re-exports from all of them
-(`kitejax/__init__.py` loads it on first use of a name).
+config -> logs -> identify -> cli; `kitejax/__init__.py` re-exports from all of them.
 A module may import its own subpackage and any lower layer, never a higher one.
 """
 
@@ -63,8 +62,8 @@ def imports_of(module: str, source: str, is_pkg: bool, known: set[str]) -> set[s
 
 def layer_of(module: str) -> int:
     parts = module.split(".")
-    if module in ("kitejax", "kitejax._api"):
-        return len(LAYERS)  # the top-level names (loaded on first use by __init__)
+    if module == "kitejax":
+        return len(LAYERS)  # the re-exporting top-level __init__
     if len(parts) == 2 and parts[1].startswith("_"):
         return 0
     return LAYERS.index(parts[1])

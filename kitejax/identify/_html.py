@@ -228,7 +228,7 @@ def _cost_svg(log: Sequence[Mapping]) -> str:
     bottom = f"{10**lo:.6g}" if log_y else f"{lo:.6g}"
     scale = "log scale" if log_y else "linear scale"
     return (
-        f'<figure><svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" '
+        f'<figure><svg width="{W}" height="{H}" '
         f'role="img" aria-label="cost per solver step">'
         f'<rect x="{m}" y="{m / 2}" width="{W - 2 * m}" height="{H - 1.5 * m}" '
         f'fill="none" stroke="#ccd"/>'
@@ -257,7 +257,7 @@ def _parameters(summary: Mapping, units: Mapping, recovery: Sequence | None) -> 
         "start",
     ]
     if truth:
-        head += ["truth", "(estimate - truth) / std"]
+        head += ["truth", "(estimate - truth) / std err (coloured)"]
     rows, bad = [], []
     for p in summary.get("parameters") or []:
         deg = "value_deg" in p

@@ -103,6 +103,10 @@ def test_the_package_names_load_on_first_use():
 
     assert kitejax.simulate.__module__ == "kitejax.analysis._simulate"
     assert "fit" in kitejax.__all__ and "fit" in dir(kitejax)
+    assert len(kitejax.__all__) > 200
+    for name in kitejax.__all__:  # every name of the import block resolves
+        assert getattr(kitejax, name) is not None, name
+    assert kitejax.physics.KiteAero is kitejax.KiteAero
     with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
         kitejax.no_such_name  # noqa: B018
 
