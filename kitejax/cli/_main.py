@@ -304,7 +304,7 @@ def version_text() -> str:
     """`kitejax X.Y.Z` and, on a second line, the versions of JAX and diffrax."""
     from importlib import metadata
 
-    from .. import __version__
+    from .._version import __version__
 
     def installed(name: str, fallback: str = "not installed") -> str:
         try:

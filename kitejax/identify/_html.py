@@ -318,10 +318,13 @@ def _fixed(summary: Mapping, units: Mapping) -> str:
         return "<p>No system parameter was held fixed.</p>"
     values = (summary.get("fitted") or {}).get("system") or {}
     rows = [[_e(n), _num(values.get(n)), _unit(units.get(n, ""))] for n in names]
+    table = _table(["parameter", "value", "unit"], rows, cls="fixed")
+    if len(rows) > 20:  # a long list: folded, opened on a click
+        table = f"<details><summary>the {len(rows)} values</summary>{table}</details>"
     return (
         f"<p>{len(names)} system parameter{'s' * (len(names) != 1)} held at their "
         f"given values: they are not in the standard errors, which leave out their "
-        f"uncertainty.</p>" + _table(["parameter", "value", "unit"], rows)
+        f"uncertainty.</p>" + table
     )
 
 

@@ -195,6 +195,7 @@ def check_in_browser(html_path: pathlib.Path, screenshot: pathlib.Path | None):
         browser = p.chromium.launch(executable_path=exe, args=["--no-sandbox"])
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.set_default_timeout(180_000)  # a busy machine renders slowly
             page.route("**/*", route)
             page.goto(html_path.as_uri(), wait_until="load")
             images = page.evaluate(

@@ -96,6 +96,9 @@ def test_version_is_the_package_version_and_loads_no_jax():
     assert lines[0] == f"kitejax {version}", proc.stdout + proc.stderr
     assert lines[1].startswith("jax ") and "diffrax " in lines[1]
     assert lines[2] == "no jax 0"
+    import kitejax
+
+    assert kitejax.__version__ == version
 
 
 def test_the_package_names_load_on_first_use():
@@ -164,3 +167,15 @@ def test_cheap_examples_run(example, capsys, monkeypatch):
     code, out, err = _run(capsys, shlex.split(example)[1:])
     assert code == 0, err
     assert out.strip()
+
+
+def test_the_generated_cli_page_shows_every_example():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen_cli", ROOT / "docs/gen_cli.py")
+    gen_cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen_cli)
+    page = gen_cli.cli_reference()
+    for example in _examples():
+        assert example in page, example
+    assert "### `kitejax params`" in page and "### `kitejax report`" in page
