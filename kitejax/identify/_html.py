@@ -203,44 +203,68 @@ def _cost_table(log: Sequence[Mapping]) -> str:
     )
 
 
+_PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+
+
+def _cost_points(log: Sequence[Mapping]) -> list[tuple[int, int, float]]:
+    """(step index over the whole log, stage, cost) of every finite recorded cost."""
+    out = []
+    for i, h in enumerate(log):
+        c = h.get("cost")
+        if isinstance(c, (int, float)) and math.isfinite(c):
+            out.append((i, int(h.get("outer") or 0), float(c)))
+    return out
+
+
 def _cost_svg(log: Sequence[Mapping]) -> str:
-    """The cost of every recorded step as an inline SVG line (log scale when every
-    cost is positive)."""
-    costs = [h.get("cost") for h in log]
-    pts = [
-        (i, float(c))
-        for i, c in enumerate(costs)
-        if isinstance(c, (int, float)) and math.isfinite(c)
-    ]
+    """The cost of every recorded step as an inline SVG plot, one line per stage (the
+    noise is re-estimated between stages, which rescales the cost); log scale when
+    every cost is positive."""
+    pts = _cost_points(log)
     if len(pts) < 2:
         return ""
-    log_y = all(c > 0 for _, c in pts)
-    ys = [math.log10(c) if log_y else c for _, c in pts]
+    log_y = all(c > 0 for _, _, c in pts)
+    ys = [math.log10(c) if log_y else c for _, _, c in pts]
     lo, hi = min(ys), max(ys)
     span = hi - lo or 1.0
-    W, H, m = 520, 180, 44
-    n = max(len(costs) - 1, 1)
-    xy = " ".join(
-        f"{m + (W - 2 * m) * i / n:.1f},{H - m / 2 - (H - 1.5 * m) * (y - lo) / span:.1f}"
-        for (i, _), y in zip(pts, ys, strict=True)
-    )
+    W, H, left, pad = 600, 200, 70, 22
+    n = max(len(log) - 1, 1)
+
+    def xy(i, y):
+        x = left + (W - left - pad) * i / n
+        return f"{x:.1f},{H - 2 * pad - (H - 3 * pad) * (y - lo) / span:.1f}"
+
+    stages = sorted({s for _, s, _ in pts})
+    lines, legend = [], []
+    for k, stage in enumerate(stages):
+        colour = _PALETTE[k % len(_PALETTE)]
+        seg = " ".join(
+            xy(i, y) for (i, s, _), y in zip(pts, ys, strict=True) if s == stage
+        )
+        lines.append(
+            f'<polyline points="{seg}" fill="none" stroke="{colour}" stroke-width="1.5"/>'
+        )
+        legend.append(
+            f'<text x="{W - pad}" y="{pad + 12 * (k + 1)}" font-size="10" '
+            f'text-anchor="end" fill="{colour}">stage {stage}</text>'
+        )
     top = f"{10**hi:.6g}" if log_y else f"{hi:.6g}"
     bottom = f"{10**lo:.6g}" if log_y else f"{lo:.6g}"
     scale = "log scale" if log_y else "linear scale"
     return (
-        f'<figure><svg width="{W}" height="{H}" '
-        f'role="img" aria-label="cost per solver step">'
-        f'<rect x="{m}" y="{m / 2}" width="{W - 2 * m}" height="{H - 1.5 * m}" '
-        f'fill="none" stroke="#ccd"/>'
-        f'<polyline points="{xy}" fill="none" stroke="#1f77b4" stroke-width="1.5"/>'
-        f'<text x="{m - 4}" y="{m / 2 + 10}" font-size="10" text-anchor="end">'
+        f'<figure><svg width="{W}" height="{H}" role="img" '
+        f'aria-label="cost per solver step">'
+        f'<rect x="{left}" y="{pad}" width="{W - left - pad}" height="{H - 3 * pad}" '
+        f'fill="none" stroke="#ccd"/>{"".join(lines)}{"".join(legend)}'
+        f'<text x="{left - 4}" y="{pad + 10}" font-size="10" text-anchor="end">'
         f"{_e(top)}</text>"
-        f'<text x="{m - 4}" y="{H - m / 2}" font-size="10" text-anchor="end">'
+        f'<text x="{left - 4}" y="{H - 2 * pad}" font-size="10" text-anchor="end">'
         f"{_e(bottom)}</text>"
-        f'<text x="{W / 2}" y="{H - 4}" font-size="11" text-anchor="middle">'
-        f"solver step (all stages)</text></svg>"
-        f"<figcaption>Cost (weighted sum of squares) per solver step, {scale}."
-        f"</figcaption></figure>"
+        f'<text x="{(W + left) / 2}" y="{H - 6}" font-size="11" text-anchor="middle">'
+        f"solver step</text></svg>"
+        f"<figcaption>Cost (weighted sum of squares) per solver step, {scale}; one "
+        f"line per stage: the noise levels are re-estimated between stages, which "
+        f"rescales the cost.</figcaption></figure>"
     )
 
 
