@@ -226,3 +226,26 @@ def test_the_page_in_a_headless_browser(tmp_path):
     assert requests == []  # nothing fetched beyond the page
     if shot is not None:
         assert shot.stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_fit_html_end_to_end(tmp_path, monkeypatch, capsys):
+    """`kitejax fit ... --html` on the bundled descent drop: the page of the real fit
+    names every free parameter with its unit and the recovery, and keeps the command
+    line (also in fit.json, for `kitejax report`)."""
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "fit"
+    argv = ["fit", "data/virtual/descent_drop", "--system",
+            "data/virtual/descent_drop/design.toml", "--out", str(out), "--html",
+            "--quiet"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    page = (out / REPORT_NAME).read_text(encoding="utf-8")
+    summary = json.loads((out / "fit.json").read_text())
+    assert summary["command"].startswith("kitejax fit data/virtual/descent_drop")
+    assert "--html" in summary["command"] and summary["command"] in page
+    rows = {r[0][0]: r for r in _rows(page, "parameters")}
+    assert set(rows) == {p["name"] for p in summary["parameters"]}
+    assert rows["main.CdS"][5] == ["m²"] and rows["wind.direction_deg"][5] == ["deg"]
+    assert len(rows["main.CdS"]) == 9  # with the truth and the error in std
+    imgs = re.findall(r'<img alt="([^"]+)"', page)
+    assert {"fit.png", "residuals.png", "correlation.png"} <= set(imgs)
