@@ -3,14 +3,18 @@
 `kitejax stability|simulate|trim FILE` dispatch on the system file's `[system] kind`;
 `kitejax fit LOG --system FILE --free NAMES...` runs an identification;
 `kitejax montecarlo FILE --samples N --out DIR` and `kitejax sensitivity FILE --out DIR`
-run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables. The CLI
-always computes in float64.
+run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables;
+`kitejax params FILE` lists the names a fit can free, with units and meanings;
+`kitejax report OUTDIR` writes a fit folder's HTML report; `kitejax --version` answers
+without loading JAX. Each verb's `--help` ends with examples and its exit codes
+(`EXAMPLES`, `EXIT_CODES`). The CLI always computes in float64.
 
 Every verb that writes checks its `--out` folder before any work
 (`kitejax.cli._outdir`), never replaces a file kitejax did not write there unless
 `--force`, and writes atomically with the umask's permissions (`kitejax._atomic`).
 Exit codes: 0 success, 1 a fit or simulation that did not converge or failed, 2 bad
-input or any operating-system error (one line on stderr, no traceback), 130
+input or any operating-system error (one line on stderr, no traceback), 3 a fit that
+converged but whose model does not explain the data (`--allow-misfit`: 0), 130
 interrupted by Ctrl-C (`kitejax.cli._interrupt`). Warnings are printed once each, as
 one line `warning: <text>`.
 """
