@@ -3,14 +3,18 @@
 `kitejax stability|simulate|trim FILE` dispatch on the system file's `[system] kind`;
 `kitejax fit LOG --system FILE --free NAMES...` runs an identification;
 `kitejax montecarlo FILE --samples N --out DIR` and `kitejax sensitivity FILE --out DIR`
-run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables. The CLI
-always computes in float64.
+run the studies of a system file's `[montecarlo]` / `[sensitivity]` tables;
+`kitejax params FILE` lists the names a fit can free, with units and meanings;
+`kitejax report OUTDIR` writes a fit folder's HTML report; `kitejax --version` answers
+without loading JAX. Each verb's `--help` ends with examples and its exit codes
+(`EXAMPLES`, `EXIT_CODES`). The CLI always computes in float64.
 
 Every verb that writes checks its `--out` folder before any work
 (`kitejax.cli._outdir`), never replaces a file kitejax did not write there unless
 `--force`, and writes atomically with the umask's permissions (`kitejax._atomic`).
 Exit codes: 0 success, 1 a fit or simulation that did not converge or failed, 2 bad
-input or any operating-system error (one line on stderr, no traceback), 130
+input or any operating-system error (one line on stderr, no traceback), 3 a fit that
+converged but whose model does not explain the data (`--allow-misfit`: 0), 130
 interrupted by Ctrl-C (`kitejax.cli._interrupt`). Warnings are printed once each, as
 one line `warning: <text>`.
 """
@@ -22,6 +26,7 @@ import contextlib
 import importlib
 import os
 import sys
+import textwrap
 import warnings
 
 __all__ = ["main"]
@@ -38,6 +43,81 @@ CLI_MODULES: dict[str, str] = {
     "point-mass-descent": "kitejax.cli._descent",
     "ground-kite": "kitejax.cli._groundkite",  # -kite
 }
+
+
+# Examples in each verb's --help (runnable from a clone: the files under data/).
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "stability": (
+        "kitejax stability data/systems/seed001.toml",
+        "kitejax stability data/systems/axisym_canopy_48kg.toml --json",
+    ),
+    "trim": (
+        "kitejax trim data/systems/seed001_dimensional.toml",
+        "kitejax trim data/systems/canopy_payload.toml --json",
+    ),
+    "simulate": (
+        "kitejax simulate data/systems/seed001_dimensional.toml --out out/seed001",
+        "kitejax simulate data/systems/wind_kite.toml --t1 5 --out out/wind_kite",
+    ),
+    "fit": (
+        "kitejax fit data/virtual/descent_drop --system "
+        "data/virtual/descent_drop/design.toml --out out/descent_fit --html",
+        "kitejax fit data/virtual/planar_seed001 --system "
+        "data/virtual/planar_seed001/system.toml --free dCN_dalpha I_a "
+        "'omega.bias[0]' --out out/planar_fit",
+        "kitejax fit data/flights/prometheus-2022/"
+        "2022-06-24-serial-6583-flight-0003-TeleMega.csv --system "
+        "data/systems/prometheus_descent.toml --map "
+        "data/systems/telemega_prometheus.map.toml --out out/prometheus",
+    ),
+    "make-drop": (
+        "kitejax make-drop data/systems/descent_drop.toml --out out/my_drop --seed 3 "
+        "--sensors data/virtual/sources/descent_drop.toml",
+    ),
+    "predict": (
+        "kitejax predict data/virtual/descent_drop --system "
+        "data/virtual/descent_drop/design.toml --fit out/descent_fit/fit.json "
+        "--out out/descent_predict",
+    ),
+    "map-template": (
+        "kitejax map-template data/flights/prometheus-2022/"
+        "2022-06-24-serial-6583-flight-0003-TeleMega.csv --out out/telemega.map.toml",
+    ),
+    "montecarlo": (
+        "kitejax montecarlo data/systems/canopy_payload_mc.toml --samples 1000 "
+        "--out out/mc",
+    ),
+    "sensitivity": (
+        "kitejax sensitivity data/systems/canopy_payload_mc.toml --out out/sensitivity",
+    ),
+    "report": ("kitejax report out/descent_fit --html",),
+}
+
+# The exit codes every verb uses (docs/cli/exit-codes.md); 3 is the fit's alone.
+EXIT_CODES: tuple[tuple[int, str], ...] = (
+    (0, "success"),
+    (1, "a fit that did not converge, or a simulation that failed"),
+    (2, "bad input, or an error reading or writing a file (one line on stderr)"),
+    (3, "the fit converged but its model does not explain the data (a misfit); "
+     "--allow-misfit turns it into 0"),
+    (130, "interrupted (Ctrl-C)"),
+)  # fmt: skip
+_CODES_OF = {"fit": (0, 1, 2, 3, 130), "params": (0, 2, 130)}
+
+
+def epilog(examples: tuple[str, ...], verb: str | None) -> str:
+    """The end of a `--help`: the examples and the exit codes of the verb (of every
+    verb for the program's own `--help`)."""
+    every = tuple(c for c, _ in EXIT_CODES)
+    codes = every if verb is None else _CODES_OF.get(verb, (0, 1, 2, 130))
+    lines = ["examples:", *(f"  {e}" for e in examples), "", "exit codes:"]
+    for c, text in EXIT_CODES:
+        if c in codes:
+            text = f"(fit) {text}" if verb is None and c == 3 else text
+            lines += textwrap.wrap(
+                text, 79, initial_indent=f"  {c:<4} ", subsequent_indent=" " * 7
+            )
+    return "\n".join(lines)
 
 
 def _system_command(command: str, args: argparse.Namespace) -> int:
@@ -62,6 +142,21 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="kitejax",
         description="Simulate parachute systems and identify their aerodynamics "
         "and apparent masses from flight logs.",
+        epilog=epilog(
+            (
+                "kitejax --version",
+                "kitejax params data/systems/seed001.toml",
+                "kitejax stability data/systems/seed001.toml",
+                "kitejax fit --help",
+            ),
+            None,
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="print the versions of kitejax, JAX and diffrax and exit",
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -152,6 +247,12 @@ def _build_parser() -> argparse.ArgumentParser:
     fi.add_argument("--no-plot", action="store_true", help="skip the figures")
     fi.add_argument("--quiet", action="store_true", help="no progress display")
     fi.add_argument(
+        "--html",
+        action="store_true",
+        help="also write report.html: one self-contained page with the parameter "
+        "table, convergence, identifiability, channel statistics and the figures",
+    )
+    fi.add_argument(
         "--allow-misfit",
         action="store_true",
         help="exit 0 (not 3) when the fit converged but the model does not explain "
@@ -180,9 +281,46 @@ def _build_parser() -> argparse.ArgumentParser:
 
     register(sub)
     _add_force(sub.choices["predict"])
-    for sp in sub.choices.values():
+    from ._params import add_params_parser
+
+    add_params_parser(sub, epilog)
+    _add_report_parser(sub)
+    for name, sp in sub.choices.items():
         add_cache_arguments(sp)
+        if name in EXAMPLES:
+            sp.epilog = epilog(EXAMPLES[name], name)
+            sp.formatter_class = argparse.RawDescriptionHelpFormatter
     return p
+
+
+class _VersionAction(argparse.Action):
+    """`kitejax --version`: the installed versions, read from the package metadata
+    (nothing numerical is imported)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, **kwargs):
+        super().__init__(
+            option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs
+        )
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
+def version_text() -> str:
+    """`kitejax X.Y.Z` and, on a second line, the versions of JAX and diffrax."""
+    from importlib import metadata
+
+    from .._version import __version__
+
+    def installed(name: str, fallback: str = "not installed") -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return fallback
+
+    deps = ", ".join(f"{n} {installed(n)}" for n in ("jax", "jaxlib", "diffrax"))
+    return f"kitejax {installed('kitejax', __version__)}\n{deps}"
 
 
 def _add_force(p: argparse.ArgumentParser) -> None:
@@ -212,6 +350,22 @@ def _add_study_parsers(sub) -> None:
     se.add_argument("--no-plot", action="store_true", help="skip the figures")
     se.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_force(se)
+
+
+def _add_report_parser(sub) -> None:
+    rp = sub.add_parser(
+        "report",
+        help="write the HTML report of an existing fit folder",
+        description="Build report.html from what `kitejax fit` wrote into its output\n"
+        "folder (fit.json, recovery.json, validation*.json, descent.json, the PNGs).",
+    )
+    rp.add_argument("out", metavar="OUTDIR", help="the fit's output folder")
+    rp.add_argument(
+        "--html",
+        action="store_true",
+        help="write report.html (the one format; the default)",
+    )
+    _add_force(rp)
 
 
 STUDY_COMMANDS = {
@@ -268,6 +422,14 @@ def _run(args: argparse.Namespace) -> int:
         from ._design import design_command
 
         return int(design_command(args) or 0)
+    if args.command == "report":
+        from ._fit import report_command
+
+        return int(report_command(args) or 0)
+    if args.command == "params":
+        from ._params import params_command
+
+        return int(params_command(args) or 0)
     if args.command in STUDY_COMMANDS:
         module, func = STUDY_COMMANDS[args.command].split(":")
         return int(getattr(importlib.import_module(module), func)(args) or 0)
@@ -322,12 +484,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    args = _build_parser().parse_args(argv)  # `--version` answers here, without JAX
+    args.command_line = ["kitejax", *(sys.argv[1:] if argv is None else argv)]
     import jax
 
     jax.config.update("jax_enable_x64", True)
     from .._atomic import guard_outputs
-
-    args = _build_parser().parse_args(argv)
     from ._cache import configure_cache
 
     guard = (
