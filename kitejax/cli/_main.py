@@ -91,6 +91,11 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
         "kitejax sensitivity data/systems/canopy_payload_mc.toml --out out/sensitivity",
     ),
     "report": ("kitejax report out/descent_fit --html",),
+    "design": (
+        "kitejax design data/systems/canopy_payload.toml --free lambda_11 lambda_22 "
+        "lambda_26 --sensors data/virtual/sources/canopy_drop_60s.toml --duration 60 "
+        "--criterion d --out out/design_canopy",
+    ),
 }
 
 # The exit codes every verb uses (docs/cli/exit-codes.md); 3 is the fit's alone.
