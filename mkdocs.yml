@@ -100,7 +100,7 @@ nav:
   - Command line:
       - Commands: cli/index.md
       - Exit codes: cli/exit-codes.md
-      - Output folders and Ctrl-C: cli/outputs.md
+      - Outputs, figures, HTML report and Ctrl-C: cli/outputs.md
   - File formats:
       - System files: reference/system-files.md
       - Channel maps: reference/channel-map.md
