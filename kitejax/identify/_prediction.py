@@ -80,7 +80,7 @@ def format_prediction_adequacy(adq: Adequacy) -> str:
     w = max([len(r.label) for r in adq.rows] + [9])
     head = (
         f"{'channel':<{w}}  {'n':>6}  {'RMS':>10}  {'stated':>10}  {'RMS/stated':>10}  "
-        f"{'R^2':>8}  {'TIC':>6}  {'lag-1':>6}  {'q/q_99':>10}  verdict"
+        f"{'R^2':>8}  {'TIC':>6}  {'lag-1':>6}  {'q/q_99':>15}  verdict"
     )
     lines = [head, "-" * len(head)]
     for r in adq.rows:
@@ -94,7 +94,7 @@ def format_prediction_adequacy(adq: Adequacy) -> str:
             verdict += " (coloured)"
         lines.append(
             f"{r.label:<{w}}  {r.n:>6d}  {r.rms:>10.3g}  {stated:>10}  {ratio:>10}  "
-            f"{r.r2:>8.3g}  {r.tic:>6.2g}  {r.lag1:>6.2f}  {q:>10}  {verdict}"
+            f"{r.r2:>8.3g}  {r.tic:>6.2g}  {r.lag1:>6.2f}  {q:>15}  {verdict}"
         )
     if any(r.sigma_stated is None for r in adq.rows):
         lines.append(
