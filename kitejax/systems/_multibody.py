@@ -673,7 +673,7 @@ class TetheredBodies(AbstractSystem):
         return out
 
     def admissible(self) -> Array | None:
-        """Every body physical ([`body_admissible`][]: positive mass and inertia about
+        """Every body physical (`body_admissible`: positive mass and inertia about
         its centre of mass, non-negative apparent-mass diagonals, a positive definite
         total mass matrix); `None` for a bare tether (traceable)."""
         if not self.bodies:
@@ -683,7 +683,7 @@ class TetheredBodies(AbstractSystem):
 
     def inadmissible_bodies(self) -> list[str]:
         """The prefixes (`""` for the main body, `"bp."`) of the bodies whose
-        parameters are not physical ([`body_admissible`][]; concrete values)."""
+        parameters are not physical (`body_admissible`; concrete values)."""
         return [b.prefix for b in self.bodies if not bool(body_admissible(b))]
 
     def parameter_refs(self) -> dict[str, ParamRef]:
