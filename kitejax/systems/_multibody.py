@@ -5,8 +5,9 @@ A [`TetheredBodies`][] system is a tuple of rigid bodies ([`Body`][]: mass prope
 about its reference point O, an apparent-mass matrix, an aerodynamic model; the pieces of
 the 6-DOF canopy) and a tuple of tethers ([`Link`][]: any `AbstractTether`, each end at
 a body point [`BodyPoint`][], a ground point with an optional winch
-[`GroundPoint`][], or free [`FreeEnd`][]). The wind-kite system of seed 000, a
-ground-tethered kite, a canopy with its payload on a riser and a bare thread between
+[`GroundPoint`][], or free [`FreeEnd`][]). The wind-kite system of *Mathematical Model of
+Spatial Motion of the Controlled Parachute-Tether System of the Wind Kite Type* ("the
+paper", docs/references.md), a ground-tethered kite, a canopy with its payload on a riser and a bare thread between
 two anchors are configurations of it.
 
 State (flat): for each body, its 13 entries `[x_N, y_E, z_D, q0..q3, u, v, w, p, q, r]`
@@ -587,8 +588,8 @@ class TetheredBodies(AbstractSystem):
 
         **Returns:** per body (names with the body's prefix): `position_ned`,
         `altitude`, `velocity_ned`, `v_body`, `omega_body`, `quat`, `euler321`,
-        `seed_angles` (theta, gamma, phi), `alpha1`, `beta1` (the seed's flow angles at
-        the centre of pressure; for the braking parachute `bp.alpha1` is the seed's
+        `seed_angles` (theta, gamma, phi), `alpha1`, `beta1` (the paper's flow angles at
+        the centre of pressure; for the braking parachute `bp.alpha1` is the paper's
         alpha_3), `sideslip`, `airspeed`, `accel_body`, `specific_force_body`,
         `omega_dot_body`, `aero_force_body`; per link (with its prefix):
         `tension_a`, `tension_b` (N, at each end), `end_a_ned`, `end_b_ned`,
