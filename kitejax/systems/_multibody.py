@@ -7,8 +7,8 @@ the 6-DOF canopy) and a tuple of tethers ([`Link`][]: any `AbstractTether`, each
 a body point [`BodyPoint`][], a ground point with an optional winch
 [`GroundPoint`][], or free [`FreeEnd`][]). The wind-kite system of *Mathematical Model of
 Spatial Motion of the Controlled Parachute-Tether System of the Wind Kite Type* ("the
-paper", docs/references.md), a ground-tethered kite, a canopy with its payload on a riser and a bare thread between
-two anchors are configurations of it.
+paper", docs/references.md), a ground-tethered kite, a canopy with its payload on a
+riser and a bare thread between two anchors are configurations of it.
 
 State (flat): for each body, its 13 entries `[x_N, y_E, z_D, q0..q3, u, v, w, p, q, r]`
 (as `CanopyPayload`), then each link's own state (none for an elastic link, the slack
