@@ -1,4 +1,4 @@
-"""Acceptance (issue 10): apparent masses of an axisymmetric canopy from a virtual drop
+"""Acceptance: apparent masses of an axisymmetric canopy from a virtual drop
 (`data/virtual/axisym_drop/`), fitted from a poor start with the preset's ties, the
 aerodynamic weights, the wind, the IMU biases and the whole initial state free. Runs
 `experiments/fit_axisym_drop.py` (one fit, about 8 minutes on 2 loaded cores)."""

@@ -1,4 +1,4 @@
-"""Acceptance (issue 10): the reported standard errors of the axisymmetric drop fit
+"""Acceptance: the reported standard errors of the axisymmetric drop fit
 are the real scatter. Runs `experiments/calibrate_axisym_drop.py`: 30 noise
 realisations of `data/virtual/axisym_drop/` (seeds 100-129, the truth fixed), each
 fitted from the truth with the acceptance fit's 27 unknowns (about 12 CPU s per fit

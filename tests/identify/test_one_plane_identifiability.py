@@ -1,4 +1,4 @@
-"""Acceptance (issue 10): the twelve apparent masses of a one-plane canopy from the
+"""Acceptance: the twelve apparent masses of a one-plane canopy from the
 bundled virtual drop (`data/virtual/canopy_drop_60s/`: swings, a brake step, a steering
 doublet and a held turn), freed together with the thirteen nonzero aerodynamic weights
 and the IMU biases. Runs `experiments/identify_one_plane.py` (one fit from the truth;

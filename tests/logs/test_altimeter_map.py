@@ -1,4 +1,4 @@
-"""The generic altimeter channel map (descent fits, issue 13)."""
+"""The generic altimeter channel map (descent fits)."""
 
 import numpy as np
 import pytest
