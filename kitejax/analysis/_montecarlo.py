@@ -102,6 +102,9 @@ class _Progress:
     def update(self, done: int, failed: int) -> None:
         if not self.enabled:
             return
+        from .._stages import said
+
+        said()
         frac = done / max(self.total, 1)
         bar = "#" * int(round(frac * self.width))
         dt = time.perf_counter() - self.t_start

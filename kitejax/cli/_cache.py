@@ -6,9 +6,10 @@ system class, same JAX version) loads the compiled executables from disk instead
 
 Location, first found: `--cache-dir DIR`; the environment variable `KITEJAX_CACHE_DIR`;
 `$XDG_CACHE_HOME/kitejax/jax`; `~/.cache/kitejax/jax`. `--no-cache` turns it off.
-Only computations that took at least `MIN_COMPILE_TIME_S` to compile are stored: the
-many tiny ones (array constructors, small reductions) are faster to recompile than to
-read, and would fill the folder.
+Every computation is stored (`MIN_COMPILE_TIME_S = 0`): a command compiles dozens of
+small programs (array constructors, the outputs along a trajectory, small reductions),
+and reading one back takes milliseconds where compiling it takes tens of milliseconds,
+more on a busy machine; the entries are small.
 
 JAX does not store computations that call back into Python, and equinox's runtime
 checks (`eqx.error_if`, inside diffrax, optimistix and lineax) are such callbacks by
@@ -27,7 +28,7 @@ import os
 __all__ = ["MIN_COMPILE_TIME_S", "add_cache_arguments", "cache_dir", "configure_cache"]
 
 ENV_VAR = "KITEJAX_CACHE_DIR"
-MIN_COMPILE_TIME_S = 0.2
+MIN_COMPILE_TIME_S = 0.0
 
 
 def cache_dir(explicit: str | None = None) -> str:

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text
+from .._stages import stage
 from ..analysis._linearise import linearise, mode_table, modes
 from ..analysis._linearise import trim as _trim
 from ..config._canopy_io import load_case
@@ -61,8 +62,10 @@ def _still_air(system):
 
 def _do_trim(system, doc):
     case = load_case(doc)
-    eq = _trim(system, case.trim_guess, controls=case.trim_controls)
-    if not bool(eq.success):
+    with stage("trimming"):
+        eq = _trim(system, case.trim_guess, controls=case.trim_controls)
+        ok = bool(eq.success)
+    if not ok:
         raise ValueError(
             f"{doc.path}: no trim found from the [trim] guess (residual norm "
             f"{float(eq.residual_norm):.3g}); give a better guess in [trim]"
@@ -98,9 +101,10 @@ def stability(system, doc, args) -> int:
     """Trim, linearise and print the modes of the file's system (still air)."""
     system = _still_air(system)
     case, eq = _do_trim(system, doc)
-    lin = linearise(system, eq.y, controls=case.trim_controls)
-    ms = modes(lin)
-    summary = _trim_summary(system, eq.y, case.trim_controls)
+    with stage("linearising"):
+        lin = linearise(system, eq.y, controls=case.trim_controls)
+        ms = modes(lin)
+        summary = _trim_summary(system, eq.y, case.trim_controls)
     if getattr(args, "json", False):
         out = {
             "system": case.name,
@@ -159,9 +163,11 @@ def simulate_command(system, doc, args) -> int:
         "max_swing_deg": float(np.degrees(np.max(np.abs(
             np.asarray(out["seed_angles"])[ok, :2])))),
     }  # fmt: skip
-    atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
+    with stage("writing"):
+        atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
     if not getattr(args, "no_plot", False):
-        _plot(files[2], np.asarray(tr.ts)[ok], out, ok, case.name)
+        with stage("figures"):
+            _plot(files[2], np.asarray(tr.ts)[ok], out, ok, case.name)
     impact = " (ground impact)" if summary["impacted"] else ""
     print(f"simulated {case.name} to t = {summary['t_end_s']:.2f} s{impact}; "
           f"wrote {out_dir}")  # fmt: skip

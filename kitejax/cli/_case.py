@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_write_text, check_not_input
+from .._stages import stage
 from ..analysis._simulate import simulate
 
 __all__ = ["columns", "run_case", "write_csv"]
@@ -34,20 +35,26 @@ def run_case(system, case, doc, args):
     check_not_input(files, [doc.path])
     ts = jnp.linspace(0.0, t1, case.n_save)
     jumps = None if case.controls is None else case.controls.jump_times()
-    tr = simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
-                  rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
-                  jump_ts=jumps, throw=False)  # fmt: skip
-    if not bool(tr.success):
+    with stage("simulating"):
+        tr = simulate(system, case.y0, 0.0, t1, ts=ts, controls=case.controls,
+                      rtol=case.rtol, atol=case.atol, max_steps=case.max_steps,
+                      jump_ts=jumps, throw=False)  # fmt: skip
+        ok = bool(tr.success)
+    if not ok:
         raise ValueError(f"{doc.path}: the simulation failed ({tr.result})")
-    return tr, tr.outputs(system, case.controls), np.asarray(tr.valid), out_dir, files
+    with stage("outputs along the trajectory"):
+        out = tr.outputs(system, case.controls)
+        valid = np.asarray(tr.valid)
+    return tr, out, valid, out_dir, files
 
 
 def write_csv(path: str, t, cols: list[str], data: list) -> None:
     """Write columns `t, *cols` (one array each, same length) atomically."""
-    buf = io.StringIO()
-    np.savetxt(buf, np.stack([np.asarray(t), *data], axis=1), delimiter=",",
-               header=",".join(["t", *cols]), comments="", fmt="%.10g")  # fmt: skip
-    atomic_write_text(path, buf.getvalue())
+    with stage("writing"):
+        buf = io.StringIO()
+        np.savetxt(buf, np.stack([np.asarray(t), *data], axis=1), delimiter=",",
+                   header=",".join(["t", *cols]), comments="", fmt="%.10g")  # fmt: skip
+        atomic_write_text(path, buf.getvalue())
 
 
 def columns(out: dict, keys, ok) -> tuple[list[str], list]:

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._stages import stage
 from ..analysis._simulate import simulate as run_simulation
 from ..config._descent_io import load_case
 from ._case import OUTPUT_FILES, columns, write_csv
@@ -70,7 +71,8 @@ def simulate_command(system, doc, args) -> int:
     }  # fmt: skip
     atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
     if not getattr(args, "no_plot", False):
-        _plot(files[2], t, out, ok, case.name)
+        with stage("figures"):
+            _plot(files[2], t, out, ok, case.name)
     end = "landed" if summary["landed"] else "ended"
     print(f"simulated {case.name}: {end} at t = {summary['t_end_s']:.2f} s, "
           f"{summary['landing_speed_m_s']:.2f} m/s; wrote {out_dir}")  # fmt: skip

@@ -81,6 +81,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .._stages import stage
 from .._toml import ConfigError, TomlDoc, load_toml
 
 __all__ = [
@@ -677,10 +678,11 @@ def fit_command(args: argparse.Namespace) -> int:
 
     log_paths = args.log if isinstance(args.log, list) else [args.log]
     out = _default_out(args, log_paths)
-    loaded = [load_log_arg(p, args.map) for p in log_paths]
-    truths = load_truths(args, log_paths)
-    doc = load_toml(args.system)
-    system = load_system(doc)
+    with stage("loading files"):
+        loaded = [load_log_arg(p, args.map) for p in log_paths]
+        truths = load_truths(args, log_paths)
+        doc = load_toml(args.system)
+        system = load_system(doc)
     table = read_fit_table(doc, len(system.state_names()))
     _window_options(args, table)
     free_initial = bool(getattr(args, "free_initial", False))
@@ -688,9 +690,10 @@ def fit_command(args: argparse.Namespace) -> int:
         system, table, args.free or table.get("free"), args.system, free_initial
     )
     _check_profile_names(args, specs)
-    system, records, held, inputs, descent = _fit_records(
-        args, system, doc, table, log_paths, loaded
-    )
+    with stage("preparing the records"):
+        system, records, held, inputs, descent = _fit_records(
+            args, system, doc, table, log_paths, loaded
+        )
     quiet = bool(getattr(args, "quiet", False))
     ties = _fit_ties(args, system, specs)
     if not quiet:
@@ -701,6 +704,32 @@ def fit_command(args: argparse.Namespace) -> int:
             f"{', '.join(map(str, log_paths))}",
             file=sys.stderr,
         )
+    with stage("fitting"):
+        result, descent = _fit_all(
+            system, records, specs, table, args, ties, quiet, out, descent
+        )
+    print(format_table(result), flush=True)  # the result first, then the files
+    with stage("report: fit.json and figures"):
+        paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
+    _drop_stale_best(out)
+    if descent is not None:
+        from ..identify._descent import write_descent_summary
+
+        with stage("report: descent summary"):
+            paths.update(write_descent_summary(result, records[0], descent, out,
+                                               plots=not args.no_plot))  # fmt: skip
+    with stage("checks after the fit"):
+        paths.update(after_fit(result, args, truths, held, out, inputs))
+        _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
+    print(f"wrote {', '.join(sorted(paths.values()))}")
+    descent_misfit = descent is not None and descent.get("status") == "misfit"
+    allow = bool(getattr(args, "allow_misfit", False))
+    return _exit_code(result, allow, descent_misfit)
+
+
+def _fit_all(system, records, specs, table, args, ties, quiet, out, descent):
+    """The fit, and for a descent record with event changes, the refits that
+    follow the fitted changes (`records[0]` replaced). Returns `(result, descent)`."""
     result = _run_fit(system, records, specs, table, args, ties, quiet, out)
     if descent is not None and len(records) == 1:  # event changes: the fitted ones
         from ..identify._descent import follow_fitted_changes
@@ -711,20 +740,7 @@ def fit_command(args: argparse.Namespace) -> int:
             descent,
             lambda s, r: _run_fit(s, [r], specs, table, args, ties, quiet, out),
         )
-    print(format_table(result), flush=True)  # the result first, then the files
-    paths = write_report(result, out, inputs=inputs, plots=not args.no_plot)
-    _drop_stale_best(out)
-    if descent is not None:
-        from ..identify._descent import write_descent_summary
-
-        paths.update(write_descent_summary(result, records[0], descent, out,
-                                           plots=not args.no_plot))  # fmt: skip
-    paths.update(after_fit(result, args, truths, held, out, inputs))
-    _profile_after_fit(result, args, truths, paths["fit.json"], ties, table)
-    print(f"wrote {', '.join(sorted(paths.values()))}")
-    descent_misfit = descent is not None and descent.get("status") == "misfit"
-    allow = bool(getattr(args, "allow_misfit", False))
-    return _exit_code(result, allow, descent_misfit)
+    return result, descent
 
 
 def _exit_code(result, allow_misfit: bool, descent_misfit: bool = False) -> int:

@@ -13,6 +13,7 @@ import json
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text
+from .._stages import stage
 from ..config._groundkite_io import load_case
 from ._case import columns, run_case, write_csv
 
@@ -42,7 +43,8 @@ def simulate(system, doc, args) -> int:
     }  # fmt: skip
     atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
     if not getattr(args, "no_plot", False):
-        _plot(files[2], t, out, ok, case.name)
+        with stage("figures"):
+            _plot(files[2], t, out, ok, case.name)
     print(f"simulated {case.name} to t = {summary['t_end_s']:.2f} s; wrote {out_dir}")
     return 0
 

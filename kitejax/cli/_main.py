@@ -24,6 +24,8 @@ import os
 import sys
 import warnings
 
+from .._stages import recording, stage
+
 __all__ = ["main"]
 
 # kind -> module providing the CLI commands `stability`, `simulate`, `trim`
@@ -44,16 +46,19 @@ def _system_command(command: str, args: argparse.Namespace) -> int:
     from .._toml import load_toml
     from ..config._system_file import load_system, system_kind
 
-    doc = load_toml(args.file)
-    kind = system_kind(doc)
-    module = importlib.import_module(CLI_MODULES[kind])
+    with stage("loading files"):
+        doc = load_toml(args.file)
+        kind = system_kind(doc)
+    with stage("import (kitejax)"):
+        module = importlib.import_module(CLI_MODULES[kind])
     handler = getattr(module, command, None)
     if handler is None:
         print(
             f"kitejax {command}: not available for system kind {kind!r}", file=sys.stderr
         )
         return 2
-    system = load_system(doc)
+    with stage("loading files"):
+        system = load_system(doc)
     return int(handler(system, doc, args) or 0)
 
 
@@ -179,7 +184,25 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_force(sub.choices["predict"])
     for sp in sub.choices.values():
         add_cache_arguments(sp)
+        _add_timing_arguments(sp, argparse.SUPPRESS)
+    _add_timing_arguments(p, False)
     return p
+
+
+def _add_timing_arguments(p: argparse.ArgumentParser, default) -> None:
+    """`--timings` and `--progress`, before or after the verb."""
+    p.add_argument(
+        "--timings",
+        action="store_true",
+        default=default,
+        help="print where the time went at the end (also KITEJAX_TIMINGS=1)",
+    )
+    p.add_argument(
+        "--progress",
+        action="store_true",
+        default=default,
+        help="progress lines on stderr even when it is not a terminal",
+    )
 
 
 def _add_force(p: argparse.ArgumentParser) -> None:
@@ -299,24 +322,39 @@ def main(argv: list[str] | None = None) -> int:
         interrupted_line,
     )
 
-    with interrupt_handling():
+    with interrupt_handling(), recording(from_process_start=argv is None) as rec:
         try:
-            return _main(argv)
+            code = _main(argv, rec)
         except KeyboardInterrupt as e:
             line = e.line if isinstance(e, Interrupted) else interrupted_line()
             if argv is None:  # the program itself: do not wait for in-flight device
                 hard_exit(line)  # work (a dispatched solver step) at shutdown
             print(line, file=sys.stderr, flush=True)
             return EXIT_INTERRUPTED
+    if argv is None:  # the program itself: skip the interpreter's teardown of JAX
+        _quick_exit(code)  # (seconds on a busy machine); everything is written
+    return code
 
 
-def _main(argv: list[str] | None) -> int:
-    import jax
+def _quick_exit(code: int) -> None:
+    """Flush stdout and stderr and end the process with `code` at once."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(int(code))
+
+
+def _main(argv: list[str] | None, rec) -> int:
+    with stage("import (JAX)"):
+        import jax
 
     jax.config.update("jax_enable_x64", True)
     from .._atomic import guard_outputs
 
     args = _build_parser().parse_args(argv)
+    rec.want_table = rec.want_table or bool(getattr(args, "timings", False))
+    if getattr(args, "progress", False):
+        rec.show_progress()
     from ._cache import configure_cache
 
     guard = (

@@ -26,6 +26,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._stages import stage
 from ..analysis._montecarlo import (
     MonteCarloResult,
     run_montecarlo,
@@ -147,7 +148,8 @@ def montecarlo_command(args) -> int:
     if args.chunk_size is not None and args.chunk_size <= 0:
         raise ValueError(f"--chunk-size must be a positive integer, got "
                          f"{args.chunk_size}")  # fmt: skip
-    cfg = load_montecarlo(args.file)
+    with stage("loading files"):
+        cfg = load_montecarlo(args.file)
     n = cfg.samples if args.samples is None else args.samples
     seed = cfg.seed if args.seed is None else args.seed
     chunk = cfg.chunk_size if args.chunk_size is None else args.chunk_size
@@ -157,19 +159,23 @@ def montecarlo_command(args) -> int:
     check_not_input(files.values(), [args.file, cfg.case.doc.path])
     design = sample_design(cfg.variables, n, seed, cfg.correlations)
     case = cfg.case
-    res = run_montecarlo(case.system, case.y0, design, 0.0, case.t1,
-                         controls=case.controls, chunk_size=chunk,
-                         progress=not args.quiet, **case.simulate_kwargs())  # fmt: skip
-    summary = summarise_montecarlo(res)
+    with stage("simulating the members"):
+        res = run_montecarlo(case.system, case.y0, design, 0.0, case.t1,
+                             controls=case.controls, chunk_size=chunk,
+                             progress=not args.quiet,
+                             **case.simulate_kwargs())  # fmt: skip
+        summary = summarise_montecarlo(res)
     summary = {"system": case.name, "file": os.path.abspath(cfg.path),
                "t1": case.t1, **summary}  # fmt: skip
     _print_table(summary)  # the result first, then the files
-    write_members_csv(files["members.csv"], res)
-    atomic_write_text(files["summary.json"],
-                      json.dumps(summary, indent=2, allow_nan=False) + "\n")  # fmt: skip
+    with stage("writing"):
+        write_members_csv(files["members.csv"], res)
+        text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        atomic_write_text(files["summary.json"], text)
     if not args.no_plot:
-        if summary.get("footprint", {}).get("points", 0) > 0:
-            plot_footprint(files["footprint.png"], res, summary)
-        plot_histograms(files["histograms.png"], res)
+        with stage("figures"):
+            if summary.get("footprint", {}).get("points", 0) > 0:
+                plot_footprint(files["footprint.png"], res, summary)
+            plot_histograms(files["histograms.png"], res)
     print(f"wrote {out}")
     return 0

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._stages import stage
 from .._toml import ConfigError, TomlDoc
 from ..analysis._simulate import simulate as _simulate
 from ..config._planar_io import read_planar_file
@@ -34,7 +35,8 @@ def _fmt_complex(re: float, im: float) -> str:
 def stability(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
     """Print the frequency equation, its roots, the jacfwd eigenvalues and Routh's
     verdict (or one JSON object with `--json`). Returns the exit code (0)."""
-    summary = stability_summary(system)
+    with stage("stability analysis"):
+        summary = stability_summary(system)
     summary["file"] = doc.path
     if getattr(args, "json", False):
         print(json.dumps(summary))
@@ -88,7 +90,8 @@ def stability(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
 
 def trim(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
     """Print the equilibrium descent (state, v0, time scale); `--json` for JSON."""
-    eq = equilibrium(system)
+    with stage("trimming"):
+        eq = equilibrium(system)
     out = {
         "file": doc.path,
         "units": "SI" if system.is_dimensional else "dimensionless",
@@ -212,19 +215,26 @@ def simulate(system: PlanarParachuteLoad, doc: TomlDoc, args) -> int:
 
     y0 = system.initial_state(alpha0, beta0, rate0, speed_ratio * system.v0())
     ts = jnp.linspace(0.0, t1, pf.n_save)
-    traj = _simulate(system, y0, 0.0, t1, ts=ts, rtol=pf.rtol, atol=pf.atol, throw=False)
-    if not bool(traj.success):
+    with stage("simulating"):
+        traj = _simulate(
+            system, y0, 0.0, t1, ts=ts, rtol=pf.rtol, atol=pf.atol, throw=False
+        )
+        ok = bool(traj.success)
+    if not ok:
         print(f"kitejax simulate: solver failed ({traj.result})")
         return 1
-    outs = {k: np.asarray(v) for k, v in traj.outputs(system).items()}
-    # Linear closed form (eqs 47-52) from the same initial angles, for comparison.
-    modal = modal_response(system, alpha0, beta0, rate0 * ts_unit)
-    theta_lin = np.asarray(modal.theta(jnp.asarray(outs["tau"])))
-    text, n_rows = _history_csv(system, doc, traj, outs, theta_lin)
-    atomic_write_text(csv_path, text)
+    with stage("outputs along the trajectory"):
+        outs = {k: np.asarray(v) for k, v in traj.outputs(system).items()}
+        # Linear closed form (eqs 47-52) from the same initial angles, for comparison.
+        modal = modal_response(system, alpha0, beta0, rate0 * ts_unit)
+        theta_lin = np.asarray(modal.theta(jnp.asarray(outs["tau"])))
+    with stage("writing"):
+        text, n_rows = _history_csv(system, doc, traj, outs, theta_lin)
+        atomic_write_text(csv_path, text)
     print(f"wrote {csv_path} ({n_rows} rows, t1 = {t1:.6g})")
     if not no_plot:
-        _history_plot(system, doc, outs, theta_lin, png_path)
+        with stage("figures"):
+            _history_plot(system, doc, outs, theta_lin, png_path)
         print(f"wrote {png_path}")
     final = np.degrees(outs["alpha_plus_beta"][-1])
     print(

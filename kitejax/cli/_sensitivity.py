@@ -23,6 +23,7 @@ import os
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text, check_not_input
+from .._stages import stage
 from ..analysis._sampling import Uniform, Variable
 from ..analysis._sensitivity import local_sensitivities, tornado
 from ..analysis._sobol import sobol_montecarlo
@@ -170,7 +171,8 @@ def sensitivity_command(args) -> int:
     """Run the CLI verb (see the module notes)."""
     if args.samples is not None and (args.samples < 0 or args.samples == 1):
         raise ValueError(f"--samples must be 0 (no Sobol) or >= 2, got {args.samples}")
-    cfg = load_sensitivity(args.file)
+    with stage("loading files"):
+        cfg = load_sensitivity(args.file)
     case = cfg.case
     n = cfg.samples if args.samples is None else args.samples
     seed = cfg.seed if args.seed is None else args.seed
@@ -183,19 +185,24 @@ def sensitivity_command(args) -> int:
                                 zip(cfg.names, cfg.lows, cfg.highs, strict=True)},
                  "quantities": list(cfg.quantities)}  # fmt: skip
     if cfg.local:
-        out["local"] = _local_block(cfg, case)
+        with stage("local sensitivities"):
+            out["local"] = _local_block(cfg, case)
     if cfg.tornado:
-        out["tornado"] = _tornado_block(cfg, case, progress)
+        with stage("tornado"):
+            out["tornado"] = _tornado_block(cfg, case, progress)
     if n >= 2:
-        out["sobol"] = _sobol_block(cfg, case, n, seed, progress)
+        with stage("Sobol indices"):
+            out["sobol"] = _sobol_block(cfg, case, n, seed, progress)
     _print(out, cfg)  # the result first, then the files
-    atomic_write_text(files["sensitivity.json"],
-                      json.dumps(out, indent=2, allow_nan=False) + "\n")  # fmt: skip
+    with stage("writing"):
+        atomic_write_text(files["sensitivity.json"],
+                          json.dumps(out, indent=2, allow_nan=False) + "\n")  # fmt: skip
     if not args.no_plot:
-        if "tornado" in out:
-            plot_tornado(files["tornado.png"], cfg, out["tornado"], out.get("local"))
-        if "sobol" in out:
-            plot_sobol(files["sobol.png"], cfg, out["sobol"])
+        with stage("figures"):
+            if "tornado" in out:
+                plot_tornado(files["tornado.png"], cfg, out["tornado"], out.get("local"))
+            if "sobol" in out:
+                plot_sobol(files["sobol.png"], cfg, out["sobol"])
     print(f"wrote {args.out}")
     return 0
 

@@ -12,6 +12,7 @@ import json
 import numpy as np
 
 from .._atomic import atomic_savefig, atomic_write_text
+from .._stages import stage
 from ..config._tethered_io import load_case
 from ._case import columns, run_case, write_csv
 
@@ -46,9 +47,11 @@ def simulate_command(system, doc, args) -> int:
         slack = np.asarray(out[lp + "slack"])[ok]
         summary["negative_tension_samples"] = int(slack.sum())
         summary["slack_impulse_Ns"] = float(np.asarray(out[lp + "slack_impulse"])[ok][-1])
-    atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
+    with stage("writing"):
+        atomic_write_text(files[1], json.dumps(summary, indent=2) + "\n")
     if not getattr(args, "no_plot", False):
-        _plot(files[2], t, out, ok, system, case.name)
+        with stage("figures"):
+            _plot(files[2], t, out, ok, system, case.name)
     note = ""
     if summary.get("negative_tension_samples"):
         note = (f"; WARNING: the rigid link's tension was negative at "

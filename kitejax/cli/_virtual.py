@@ -25,6 +25,7 @@ import sys
 import tomllib
 
 from .._atomic import check_not_input
+from .._stages import stage
 from .._toml import ConfigError, loads_toml
 from ..config._scenario import scenario_from_doc
 from ..config._system_file import load_system
@@ -134,9 +135,10 @@ def make_drop_command(args: argparse.Namespace) -> int:
         doc_name = f"{args.system} (with the [scenario] tables of {args.sensors})"
     else:
         doc_name = args.system
-    doc = loads_toml(system_text, doc_name)
-    system = load_system(doc)
-    y0, t0, t1, controls = scenario_from_doc(system, doc)
+    with stage("loading files"):
+        doc = loads_toml(system_text, doc_name)
+        system = load_system(doc)
+        y0, t0, t1, controls = scenario_from_doc(system, doc)
     if t1_override is not None:
         t1 = t1_override
     if args.t1 is not None:
@@ -157,20 +159,21 @@ def make_drop_command(args: argparse.Namespace) -> int:
     ]
     check_not_input(outs, inputs)
     command = _command_line(args)
-    log, truth = make_virtual_log(
-        system,
-        y0,
-        t0,
-        t1,
-        sensors,
-        controls=controls,
-        seed=int(args.seed),
-        out_dir=args.out,
-        system_toml=system_text,
-        command=command,
-        description=os.path.basename(os.path.normpath(args.out)),
-        force=bool(getattr(args, "force", False)),
-    )
+    with stage("simulating and recording the log"):
+        log, truth = make_virtual_log(
+            system,
+            y0,
+            t0,
+            t1,
+            sensors,
+            controls=controls,
+            seed=int(args.seed),
+            out_dir=args.out,
+            system_toml=system_text,
+            command=command,
+            description=os.path.basename(os.path.normpath(args.out)),
+            force=bool(getattr(args, "force", False)),
+        )
     print(
         f"kitejax make-drop: wrote {args.out}/ (log.csv, map.toml, truth.json, "
         f"system.toml, README.md)",

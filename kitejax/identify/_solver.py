@@ -209,6 +209,9 @@ def _init_state(solver, fn, y, args, options):
 
 
 def _default_progress(msg: str) -> None:
+    from .._stages import said
+
+    said()
     print(msg, file=sys.stderr, flush=True)
 
 
