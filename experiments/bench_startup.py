@@ -152,13 +152,17 @@ def main():
     names = a.only or list(COMMANDS)
     load0 = load_line()
     baseline = measure_baseline(max(a.repeats, 3))
+    print(f"baseline: {baseline[0]:.1f} s wall, {baseline[1]:.1f} s CPU ({load0})",
+          file=sys.stderr, flush=True)  # fmt: skip
     results = {}
     with tempfile.TemporaryDirectory(prefix="kitejax_bench_startup_") as tmp:
         for name in names:
             results[name] = measure_command(name, a.repeats, not a.skip_cold, tmp)
             r = results[name]
-            print(f"{name}: warm {r['warm'][0]:.1f} s"
-                  + (f", cold {r['cold'][0]:.1f} s" if "cold" in r else ""),
+            print(f"{name}: warm {r['warm'][0]:.1f} s (cpu {r['warm'][1]:.1f})"
+                  + (f", cold {r['cold'][0]:.1f} s (cpu {r['cold'][1]:.1f})"
+                     if "cold" in r else "")
+                  + f", load {os.getloadavg()[0]:.1f}",
                   file=sys.stderr, flush=True)  # fmt: skip
             if r["warm_rc"] not in (0, 3):
                 print(r["stderr_tail"], file=sys.stderr)

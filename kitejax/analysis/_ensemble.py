@@ -10,6 +10,8 @@ for one flight; batching is vmap's job). Each member reports its own `success`,
 - Several devices: the batch axis is sharded over a 1-D `jax.sharding.Mesh` of all
   devices (members padded to a multiple of the device count); on one device this is
   plain vmap.
+- `method="auto"` (the default): the lock-step solver where it is valid, else
+  vmapped diffrax solves (see `choose_method` for the rule).
 - `method="lockstep"`: the batched Dormand-Prince 5(4) of `_lockstep.py` instead of
   vmapped diffrax solves: every member steps in one `lax.while_loop` over the whole
   batch (per-member steps, saves and status), the batch split over the devices with
@@ -38,7 +40,7 @@ from ._lockstep_w import check_w_options, lockstep_w
 from ._lockstep_w_sparse import compressed_jacobian, stiff_structure
 from ._simulate import Trajectory, flagging, simulate
 
-__all__ = ["batch_parameters", "simulate_ensemble"]
+__all__ = ["batch_parameters", "choose_method", "simulate_ensemble"]
 
 
 def batch_parameters(
@@ -105,7 +107,7 @@ def simulate_ensemble(
     controls_batched: bool = False,
     chunk_size: int | None = None,
     shard: bool = True,
-    method: str = "vmap",
+    method: str = "auto",
     **simulate_kwargs,
 ) -> Trajectory:
     """Simulate an ensemble of systems and/or initial states.
@@ -128,7 +130,11 @@ def simulate_ensemble(
       from
       `XLA_FLAGS=--xla_force_host_platform_device_count=N` set before `jax` is
       imported (use N = the number of cores).
-    - `method`: `"vmap"` (vmapped [`simulate`][]: any diffrax solver and adjoint,
+    - `method`: `"auto"` (default): `"lockstep"` when the options are its own,
+      save times `ts` are given and no input is being differentiated in reverse
+      mode (under `jax.grad`: `"vmap"`, which has reverse mode), else `"vmap"`
+      (the rule: `kitejax.analysis._ensemble.choose_method`); `"vmap"`
+      (vmapped [`simulate`][]: any diffrax solver and adjoint,
       reverse-mode gradients) or `"lockstep"` (the batched Dormand-Prince 5(4) of
       `kitejax.analysis._lockstep`: much faster for large batches, differentiable in
       forward mode only, options `rtol`, `atol`, `dt0`, `max_steps`,
@@ -145,6 +151,9 @@ def simulate_ensemble(
     `success[b]` says whether member `b` finished (read it: failures are not raised,
     a failed member is flagged and the others go on; `throw` is not an option here).
     """
+    method = choose_method(
+        method, simulate_kwargs, ts, (systems_batched, y0s, controls, t0, t1, ts)
+    )
     vmap_kwargs = flagging(simulate_kwargs, "simulate_ensemble")
     # The barrier keeps XLA from fusing the computation of start states made under a
     # caller's jit into their batching: broadcast to a batch of one member, a rotated
@@ -198,9 +207,65 @@ def simulate_ensemble(
         out = _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, vmap_kwargs)
     else:
         raise ValueError(
-            f"method must be 'vmap' or 'lockstep' or 'lockstep_w', got {method!r}"
+            f"method must be 'auto', 'vmap', 'lockstep' or 'lockstep_w', got {method!r}"
         )
     return _unpad(out, n)
+
+
+def choose_method(method: str, simulate_kwargs: dict, ts, inputs) -> str:
+    """The ensemble method `method="auto"` stands for (any other `method` is kept).
+
+    `"lockstep"` (the batched Dormand-Prince 5(4), several times faster than vmapped
+    diffrax solves on CPU) when all of these hold, else `"vmap"`:
+
+    - the options are the lock-step solver's own (`rtol`, `atol`, `dt0`,
+      `max_steps`, `stop_at_ground`, `jump_ts`): a diffrax `solver`, an `adjoint` or
+      any other [`simulate`][] option takes `"vmap"`, which honours it;
+    - save times `ts` are given (without them `"vmap"` saves only the end state,
+      the lock-step solver 201 points: the default keeps `"vmap"`'s shapes);
+    - no input is being differentiated in reverse mode where the call sees it:
+      under `jax.grad`, `jax.vjp` or `jax.linearize` of a function that calls
+      `simulate_ensemble` (also through `jax.vmap`), the inputs are JAX's tracers of
+      linearisation and `"vmap"` is taken, which has reverse mode (the lock-step
+      loop is forward-mode only). Forward mode (`jax.jvp`, `jax.jacfwd`) keeps
+      `"lockstep"`, which has it (vmapped diffrax solves with their default
+      adjoint have reverse mode only).
+
+    The one case the rule cannot see: a `jax.jit`-compiled function that calls
+    `simulate_ensemble` and is then differentiated in reverse mode from outside
+    (`jax.grad(jax.jit(f))`): inside the jit the inputs are plain traced arrays, the
+    lock-step solver is taken, and JAX refuses the reverse pass of its
+    `lax.while_loop` ("Reverse-mode differentiation does not work for
+    lax.while_loop"); pass `method="vmap"` there.
+    """
+    if method != "auto":
+        return method
+    if set(simulate_kwargs) - set(_DP5_DEFAULTS):
+        return "vmap"
+    if ts is None:
+        return "vmap"
+    if any(_reverse_mode(x) for x in jax.tree_util.tree_leaves(inputs)):
+        return "vmap"
+    return "lockstep"
+
+
+def _reverse_mode(x, depth: int = 0) -> bool:
+    """Whether `x` is (or wraps, through batching or forward mode) a tracer of
+    reverse-mode differentiation: JAX's linearisation (`jax.grad`, `jax.vjp`,
+    `jax.linearize`) traces with `LinearizeTracer`s, or with `JVPTracer`s whose
+    tangents are partial-evaluation tracers; `jax.jvp` and `jax.jacfwd` with
+    `JVPTracer`s whose tangents are values."""
+    if not isinstance(x, jax.core.Tracer) or depth > 16:
+        return False
+    names = {c.__name__ for c in type(x).__mro__}
+    if "LinearizeTracer" in names:
+        return True
+    if "JVPTracer" in names and type(getattr(x, "tangent", None)).__name__ == (
+        "JaxprTracer"
+    ):
+        return True
+    inner = [getattr(x, a, None) for a in ("val", "primal")]
+    return any(_reverse_mode(v, depth + 1) for v in inner if v is not None)
 
 
 def _vmapped(controls_batched, t0, t1, ts, kwargs):
