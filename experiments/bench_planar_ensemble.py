@@ -5,7 +5,8 @@ rho = 1.2256 kg/m^3, g = 9.8054 m/s^2), members with C_T and dCN_dalpha spread 5
 (normal, seeded) and release angles alpha uniform in [-30, 30] deg, 10 s, rtol 1e-6,
 atol 1e-8, 201 saved points. Timed in one process (second call; compile separately):
 
-- kitejax `simulate_ensemble(method="lockstep")` (sharded over all host devices),
+- kitejax `simulate_ensemble` with its default method (`"auto"`) and
+  `method="lockstep"` (sharded over all host devices),
   the same with `shard=False` (one device), `method="vmap"` (vmapped diffrax), and a
   loop of single jitted `kj.simulate` calls (a subset, scaled);
 - BASELINE numba: a compiled scalar Dormand-Prince 5(4) looping over every member, the
@@ -28,6 +29,7 @@ to `--devices` (default: the number of cores) before importing jax, as a user mu
 import argparse
 import json
 import os
+import sys
 import time
 
 from _bench_common import entry, load_line, set_host_devices, timed, timed_once
@@ -40,6 +42,7 @@ _p.add_argument("--loop-members", type=int, default=200)
 _p.add_argument("--ref-members", type=int, default=50)
 _p.add_argument("--repeats", type=int, default=5)
 _p.add_argument("--skip-vmap", action="store_true")
+_p.add_argument("--write-docs", action="store_true", help="replace its benchmarks block")
 ARGS = _p.parse_args()
 set_host_devices(ARGS.devices)
 
@@ -93,6 +96,7 @@ def main():
                           err_tol_units=acc[0], err_theta_rad=acc[1],
                           mean_steps=steps)  # fmt: skip
 
+    kitejax_case("kitejax_default", shard=True)  # method="auto"
     kitejax_case("kitejax_lockstep_sharded", method="lockstep")
     kitejax_case("kitejax_lockstep_one_device", method="lockstep", shard=False)
     if not ARGS.skip_vmap:
@@ -170,6 +174,49 @@ def report(res):
     os.makedirs(OUT, exist_ok=True)
     kj.atomic_write_text(os.path.join(OUT, "bench.json"), json.dumps(res, indent=2))
     print(f"wrote {os.path.abspath(OUT)}")
+    if ARGS.write_docs:
+        from _bench_common import write_docs
+
+        cmd = "python experiments/bench_planar_ensemble.py " + " ".join(
+            a for a in sys.argv[1:] if a != "--write-docs"
+        )
+        print(f"wrote {write_docs('bench_planar_ensemble', docs_table(res), cmd)}")
+
+
+DOCS_ROWS = {
+    "kitejax_default": 'default (`method="auto"`: lock-step here), 2 devices',
+    "kitejax_lockstep_sharded": '`method="lockstep"`, 2 devices',
+    "kitejax_lockstep_one_device": '`method="lockstep"`, `shard=False`',
+    "kitejax_vmap_diffrax": '`method="vmap"` (diffrax Tsit5)',
+    "kitejax_loop_of_single_jitted_simulate": "loop of single jitted `kj.simulate`",
+    "BASELINE_numba_dp5_loop": "BASELINE numba DP5 loop",
+    "BASELINE_scipy_rk45_loop": "BASELINE scipy RK45 loop",
+}
+
+
+def docs_table(res) -> str:
+    """The benchmarks page's table of `res` (after `report`)."""
+    lines = [
+        f"{res['members']} members, {res['devices']} host device(s).",
+        "",
+        "| method | us/member wall (cpu) | x numba wall (cpu) | x faster than scipy "
+        "| error (tol units) | steps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, label in DOCS_ROWS.items():
+        r = res.get(key)
+        if r is None:
+            continue
+        err = r.get("err_tol_units")
+        steps = r.get("mean_steps")
+        lines.append(
+            f"| {label} | {r['us_per_member']:.1f} ({r['cpu_us_per_member']:.1f}) "
+            f"| {r['ratio_to_numba_wall']:.2f} ({r['ratio_to_numba_cpu']:.2f}) "
+            f"| {r['speedup_over_scipy_wall']:.0f} "
+            f"| {'-' if err is None else f'{err:.2g}'} "
+            f"| {'-' if steps is None else f'{steps:.0f}'} |"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -331,9 +331,9 @@ def main(argv: list[str] | None = None) -> int:
                 hard_exit(line)  # work (a dispatched solver step) at shutdown
             print(line, file=sys.stderr, flush=True)
             return EXIT_INTERRUPTED
-    if argv is None:  # the program itself: skip the interpreter's teardown of JAX
-        _quick_exit(code)  # (seconds on a busy machine); everything is written
-    return code
+    if argv is None and sys.getprofile() is None and sys.gettrace() is None:
+        _quick_exit(code)  # the program itself, not profiled or traced: skip the
+    return code  # interpreter's teardown of JAX (seconds on a busy machine)
 
 
 def _quick_exit(code: int) -> None:

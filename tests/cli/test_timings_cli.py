@@ -63,3 +63,11 @@ def test_no_table_without_the_flag(capsys, monkeypatch, repo_root):
     system = str(repo_root / "data/systems/seed001.toml")
     assert main(["trim", system, "--no-cache"]) == 0
     assert "timings (" not in capsys.readouterr().err
+
+
+def test_import_kitejax_does_not_import_matplotlib(repo_root):
+    code = "import sys, kitejax, kitejax.cli; print('matplotlib' in sys.modules)"
+    env = dict(os.environ, PYTHONPATH=str(repo_root))
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                       text=True, check=True)  # fmt: skip
+    assert p.stdout.strip() == "False"
