@@ -59,7 +59,7 @@ def _loop(values, y0s):
 def test_vmap_equals_loop_and_chunks():
     y0s = jnp.stack([jnp.array([h, 0.0]) for h in (500.0, 100.0, 800.0, 50.0, 300.0)])
     sysb = batch_parameters(BASE, ["k"], KS)
-    ens = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS)
+    ens = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, method="vmap")
     loop = _loop(KS, y0s)
     for b, tr in enumerate(loop):
         np.testing.assert_allclose(
@@ -71,13 +71,13 @@ def test_vmap_equals_loop_and_chunks():
     assert set(np.asarray(ens.impacted).tolist()) == {True, False}
     assert np.all(np.asarray(ens.success))
     # Chunked (padded: 5 members in chunks of 2) gives the same answer.
-    ch = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, chunk_size=2)
+    ch = simulate_ensemble(sysb, y0s, 0.0, 20.0, ts=TS, method="vmap", chunk_size=2)
     assert ch.ys.shape == ens.ys.shape
     np.testing.assert_allclose(
         np.asarray(ch.ys), np.asarray(ens.ys), rtol=1e-12, atol=1e-12
     )
     # One shared y0 broadcast to all members.
-    one = simulate_ensemble(sysb, y0s[0], 0.0, 20.0, ts=TS)
+    one = simulate_ensemble(sysb, y0s[0], 0.0, 20.0, ts=TS, method="vmap")
     assert one.ys.shape[0] == 5
 
 
@@ -136,10 +136,12 @@ def test_failed_member_is_flagged_not_raised():
         )  # fmt: skip
         for b in (0, 2)
     ]
-    ens = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, max_steps=60)
+    ens = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, method="vmap", max_steps=60)
     _check_failed_member(ens, singles)
     # Chunked (3 members in chunks of 2: padded) gives the same.
-    ch = simulate_ensemble(sysb, FAIL_Y0, 0.0, 20.0, ts=TS, max_steps=60, chunk_size=2)
+    ch = simulate_ensemble(
+        sysb, FAIL_Y0, 0.0, 20.0, ts=TS, method="vmap", max_steps=60, chunk_size=2
+    )
     _check_failed_member(ch, singles)
 
 
@@ -161,7 +163,7 @@ def test_gradient_through_ensemble_equals_loop_of_gradients():
 
     def loss_ens(ks):
         sysb = batch_parameters(BASE, ["k"], ks[:, None])
-        tr = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS)
+        tr = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, method="vmap")
         return jnp.sum(tr.ys[:, -1, 0] ** 2) * 1e-6
 
     def loss_one(k):
@@ -199,8 +201,8 @@ def test_sharded_over_two_cpu_devices_equals_single_device():
         from kitejax.analysis._ensemble import batch_parameters, simulate_ensemble
         sysb = batch_parameters(BASE, ["k"], KS)
         y0 = jnp.array([800.0, 0.0])
-        a = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS)
-        b = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, shard=False)
+        a = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, method="vmap")
+        b = simulate_ensemble(sysb, y0, 0.0, 20.0, ts=TS, method="vmap", shard=False)
         np.testing.assert_allclose(np.asarray(a.ys), np.asarray(b.ys), rtol=1e-12)
         assert a.ys.shape[0] == 5
         # A failed member under sharding (3 members over 2 devices: padded).
@@ -210,7 +212,7 @@ def test_sharded_over_two_cpu_devices_equals_single_device():
                                20.0, ts=TS, max_steps=60) for b in (0, 2)]
         sysf = batch_parameters(BASE, ["k"], FAIL_KS)
         _check_failed_member(simulate_ensemble(sysf, FAIL_Y0, 0.0, 20.0, ts=TS,
-                                               max_steps=60), singles)
+                                               method="vmap", max_steps=60), singles)
         print("OK")
         """
     )

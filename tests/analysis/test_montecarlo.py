@@ -46,7 +46,11 @@ def test_reproducible_from_seed(planar, capsys):
     for k, v in r1.quantities.items():
         np.testing.assert_array_equal(v, r2.quantities[k])
         assert not np.allclose(v, r3.quantities[k])
-    # Members equal single runs of the same parameters and release.
+    # Members equal single runs of the same parameters and release: the vmapped
+    # diffrax solves exactly, the default (lock-step) solver within the tolerance.
+    rv = _run(planar, d1, method="vmap")
+    for k, v in r1.quantities.items():
+        np.testing.assert_allclose(v, rv.quantities[k], rtol=1e-5, atol=1e-7)
     system, y0 = planar
     for b in (0, 5):
         s = system.with_parameters(["C_T", "dCN_dalpha"], d1.values[b, :2])
@@ -54,7 +58,7 @@ def test_reproducible_from_seed(planar, capsys):
         tr = kj.simulate(s, y, 0.0, 30.0, **OPTS)
         q = kj.quantities(s, tr, 0.0)
         for k, v in q.items():
-            np.testing.assert_allclose(r1.quantities[k][b], float(v), rtol=1e-10)
+            np.testing.assert_allclose(rv.quantities[k][b], float(v), rtol=1e-10)
     # The progress bar goes to stderr and ends at the member count.
     kj.run_montecarlo(system, y0, d1, 0.0, 30.0, chunk_size=4, **OPTS)
     err = capsys.readouterr().err
