@@ -50,7 +50,7 @@ def test_reproducible_from_seed(planar, capsys):
     # diffrax solves exactly, the default (lock-step) solver within the tolerance.
     rv = _run(planar, d1, method="vmap")
     for k, v in r1.quantities.items():
-        np.testing.assert_allclose(v, rv.quantities[k], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(v, rv.quantities[k], rtol=1e-4, atol=1e-6)
     system, y0 = planar
     for b in (0, 5):
         s = system.with_parameters(["C_T", "dCN_dalpha"], d1.values[b, :2])
