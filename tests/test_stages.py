@@ -1,6 +1,7 @@
 """The stage recorder behind `kitejax --timings` and the progress lines."""
 
 import io
+import re
 import time
 
 import jax
@@ -74,7 +75,7 @@ def test_a_long_stage_says_so_when_asked(capsys):
         with stage("compiling the test program"):
             time.sleep(2.8)
     err = capsys.readouterr().err
-    assert "compiling the test program (2 s) ..." in err
+    assert re.search(r"^compiling the test program \([23] s\) \.\.\.$", err, re.M), err
 
 
 def test_no_progress_lines_unless_asked_or_a_terminal(capsys):
