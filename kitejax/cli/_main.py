@@ -29,6 +29,8 @@ import sys
 import textwrap
 import warnings
 
+from .._stages import recording, stage
+
 __all__ = ["main"]
 
 # kind -> module providing the CLI commands `stability`, `simulate`, `trim`
@@ -129,16 +131,19 @@ def _system_command(command: str, args: argparse.Namespace) -> int:
     from .._toml import load_toml
     from ..config._system_file import load_system, system_kind
 
-    doc = load_toml(args.file)
-    kind = system_kind(doc)
-    module = importlib.import_module(CLI_MODULES[kind])
+    with stage("loading files"):
+        doc = load_toml(args.file)
+        kind = system_kind(doc)
+    with stage("import (kitejax)"):
+        module = importlib.import_module(CLI_MODULES[kind])
     handler = getattr(module, command, None)
     if handler is None:
         print(
             f"kitejax {command}: not available for system kind {kind!r}", file=sys.stderr
         )
         return 2
-    system = load_system(doc)
+    with stage("loading files"):
+        system = load_system(doc)
     return int(handler(system, doc, args) or 0)
 
 
@@ -295,6 +300,8 @@ def _build_parser() -> argparse.ArgumentParser:
         if name in EXAMPLES:
             sp.epilog = epilog(EXAMPLES[name], name)
             sp.formatter_class = argparse.RawDescriptionHelpFormatter
+        _add_timing_arguments(sp, argparse.SUPPRESS)
+    _add_timing_arguments(p, False)
     return p
 
 
@@ -326,6 +333,22 @@ def version_text() -> str:
 
     deps = ", ".join(f"{n} {installed(n)}" for n in ("jax", "jaxlib", "diffrax"))
     return f"kitejax {installed('kitejax', __version__)}\n{deps}"
+
+
+def _add_timing_arguments(p: argparse.ArgumentParser, default) -> None:
+    """`--timings` and `--progress`, before or after the verb."""
+    p.add_argument(
+        "--timings",
+        action="store_true",
+        default=default,
+        help="print where the time went at the end (also KITEJAX_TIMINGS=1)",
+    )
+    p.add_argument(
+        "--progress",
+        action="store_true",
+        default=default,
+        help="progress lines on stderr even when it is not a terminal",
+    )
 
 
 def _add_force(p: argparse.ArgumentParser) -> None:
@@ -477,21 +500,36 @@ def main(argv: list[str] | None = None) -> int:
         interrupted_line,
     )
 
-    with interrupt_handling():
+    with interrupt_handling(), recording(from_process_start=argv is None) as rec:
         try:
-            return _main(argv)
+            code = _main(argv, rec)
         except KeyboardInterrupt as e:
             line = e.line if isinstance(e, Interrupted) else interrupted_line()
             if argv is None:  # the program itself: do not wait for in-flight device
                 hard_exit(line)  # work (a dispatched solver step) at shutdown
             print(line, file=sys.stderr, flush=True)
             return EXIT_INTERRUPTED
+    if argv is None and sys.getprofile() is None and sys.gettrace() is None:
+        _quick_exit(code)  # the program itself, not profiled or traced: skip the
+    return code  # interpreter's teardown of JAX (seconds on a busy machine)
 
 
-def _main(argv: list[str] | None) -> int:
+def _quick_exit(code: int) -> None:
+    """Flush stdout and stderr and end the process with `code` at once."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(int(code))
+
+
+def _main(argv: list[str] | None, rec) -> int:
     args = _build_parser().parse_args(argv)  # `--version` answers here, without JAX
     args.command_line = ["kitejax", *(sys.argv[1:] if argv is None else argv)]
-    import jax
+    rec.want_table = rec.want_table or bool(getattr(args, "timings", False))
+    if getattr(args, "progress", False):
+        rec.show_progress()
+    with stage("import (JAX)"):
+        import jax
 
     jax.config.update("jax_enable_x64", True)
     from .._atomic import guard_outputs
