@@ -223,6 +223,15 @@ def stage(name: str):
         rec.exit()
 
 
+def current_stage() -> str | None:
+    """The innermost running stage's name (None outside `recording` or any stage)."""
+    rec = _active
+    if rec is None:
+        return None
+    with _lock:
+        return rec.stack[-1][0] if rec.stack else None
+
+
 def said() -> None:
     """Tell the recorder that the command printed a progress message of its own
     (clears a progress line and restarts the 2 s silence count)."""

@@ -117,3 +117,33 @@ def test_stage_outside_a_recording_does_nothing():
 def test_timings_from_the_environment(monkeypatch, value, expected):
     monkeypatch.setenv("KITEJAX_TIMINGS", value)
     assert _stages.timings_from_env() is expected
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_study_progress_bar_is_labelled_by_the_stage_and_moves_line_by_line():
+    """A study's bar says which stage it belongs to (not "monte carlo" during a
+    tornado); written to a file or a pipe, each chunk is a line of its own, while a
+    terminal gets one line redrawn in place."""
+    from kitejax.analysis._montecarlo import _Progress
+
+    log = io.StringIO()
+    with recording(timings=False), stage("tornado"):
+        bar = _Progress(4, True, stream=log)
+        for done in (2, 4):
+            bar.update(done, 0)
+    lines = log.getvalue().splitlines()
+    assert [ln.split(" [")[0] for ln in lines] == ["tornado", "tornado"]
+    assert "2/4 members" in lines[0] and "4/4 members" in lines[1]
+    assert "\r" not in log.getvalue()
+
+    tty = _Tty()
+    bar = _Progress(4, True, stream=tty)  # outside any stage
+    bar.update(2, 1)
+    bar.update(4, 1)
+    text = tty.getvalue()
+    assert text.startswith("\rmonte carlo [") and text.count("\r") == 2
+    assert text.endswith("\n") and text.count("\n") == 1

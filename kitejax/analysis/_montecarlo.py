@@ -92,12 +92,20 @@ class MonteCarloResult:
 
 
 class _Progress:
-    """A one-line text progress bar on stderr (no dependency)."""
+    """A text progress bar on stderr (no dependency), labelled with the command's
+    running stage ("tornado", "Sobol indices", ...; "monte carlo" outside one). On a
+    terminal one line is redrawn; elsewhere (a log file, a pipe) each chunk adds a line.
+    """
 
     def __init__(self, total: int, enabled: bool, stream=None, width: int = 30):
+        from .._stages import current_stage
+
         self.total, self.enabled, self.width = total, enabled, width
         self.stream = sys.stderr if stream is None else stream
         self.t_start = time.perf_counter()
+        self.label = current_stage() or "monte carlo"
+        isatty = getattr(self.stream, "isatty", None)
+        self.redraw = bool(isatty and isatty())
 
     def update(self, done: int, failed: int) -> None:
         if not self.enabled:
@@ -109,12 +117,12 @@ class _Progress:
         bar = "#" * int(round(frac * self.width))
         dt = time.perf_counter() - self.t_start
         eta = dt / frac - dt if frac > 0 else math.nan
-        self.stream.write(
-            f"\rmonte carlo [{bar:<{self.width}}] {done}/{self.total} members, "
-            f"{failed} failed, {dt:.1f} s elapsed, ETA {eta:.0f} s"
-        )
-        if done >= self.total:
-            self.stream.write("\n")
+        text = (f"{self.label} [{bar:<{self.width}}] {done}/{self.total} members, "
+                f"{failed} failed, {dt:.1f} s elapsed, ETA {eta:.0f} s")  # fmt: skip
+        if self.redraw:
+            self.stream.write("\r" + text + ("\n" if done >= self.total else ""))
+        else:
+            self.stream.write(text + "\n")
         self.stream.flush()
 
 
