@@ -455,11 +455,28 @@ def _adequacy(summary: Mapping) -> str:
         "verdict",
         "why",
     ]
-    crit = adq.get("criteria") or {}
-    note = ", ".join(f"{k} = {v}" for k, v in crit.items())
+    note = _criteria_words(adq.get("criteria") or {})
     return _table(head, rows, bad=bad, cls="adequacy") + (
         f'<p class="muted">Criteria: {_e(note)}.</p>' if note else ""
     )
+
+
+def _criteria_words(crit: dict) -> str:
+    """The adequacy criteria of `fit.json` in words (docs/fitting/adequacy.md)."""
+    if not crit:
+        return ""
+    g = crit.get
+    words = [
+        f"a component with at least {g('min_samples', '?')} samples is not explained "
+        f"when its RMS exceeds {g('rms_factor', '?')} times the stated sigma (unless "
+        f"the error is under {100 * float(g('small_fraction', 0)):g} % of the "
+        f"channel's spread), or when R² < 0 on a channel whose spread exceeds "
+        f"{g('signal_factor', '?')} times its noise",
+        f"without a stated sigma, also when the residual's lag-1 autocorrelation "
+        f"exceeds {g('lag1_max', '?')}",
+        f"Ljung-Box over {g('q_lags', '?')} lags",
+    ]
+    return "; ".join(words)
 
 
 def _validation(out_dir: str, names: Sequence[str]) -> str:
