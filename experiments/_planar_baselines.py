@@ -1,4 +1,4 @@
-"""The planar seed-001 ensemble of the benchmarks and its BASELINES (numba DP5, scipy):
+"""The planar 1964-report ensemble of the benchmarks and its BASELINES (numba DP5, scipy):
 members, per-member constants, the right-hand side in plain Python (`math`), a numba
 Dormand-Prince 5(4) loop with the lock-step solver's algorithm, a scipy loop.
 
@@ -14,7 +14,7 @@ import numpy as np
 import kitejax as kj
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-FILE = os.path.join(HERE, "..", "data", "systems", "seed001.toml")
+FILE = os.path.join(HERE, "..", "data", "systems", "planar_1964.toml")
 SCALES = dict(r=0.762, rho=1.2256, g=9.8054)
 T1, N_SAVE, RTOL, ATOL = 10.0, 201, 1e-6, 1e-8
 

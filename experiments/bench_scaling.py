@@ -1,4 +1,4 @@
-"""Scaling: cost of the planar seed-001 ensemble against the batch size (1 to 100,000).
+"""Scaling: cost of the planar 1964-report ensemble against the batch size (1 to 100,000).
 
 The members of `experiments/bench_planar_ensemble.py` (C_T and dCN_dalpha spread 5 %,
 random release angles, 10 s, rtol 1e-6, atol 1e-8, 201 saved points). For each batch
@@ -132,7 +132,7 @@ def save(rows):
         a.set_xlabel("members in the batch")
         a.grid(True, which="both", alpha=0.3)
     ax[0].legend(fontsize=8)
-    fig.suptitle(f"planar seed-001 ensemble, 10 s, rtol {RTOL}; {meta['machine']}, "
+    fig.suptitle(f"planar 1964-report ensemble, 10 s, rtol {RTOL}; {meta['machine']}, "
                  f"{meta['devices']} host devices", fontsize=9)  # fmt: skip
     fig.tight_layout()
     kj.atomic_savefig(fig, os.path.join(OUT, "scaling.png"), dpi=120)

@@ -37,8 +37,8 @@ README_FIT_FREE = [
 ]  # fmt: skip
 # name -> (label, kitejax arguments; "{out}" is a fresh output folder)
 COMMANDS = {
-    "seed001": ("`kitejax simulate data/systems/seed001.toml`",
-                ["simulate", "data/systems/seed001.toml", "--out", "{out}"]),
+    "planar_1964": ("`kitejax simulate data/systems/planar_1964.toml`",
+                ["simulate", "data/systems/planar_1964.toml", "--out", "{out}"]),
     "stability": ("`kitejax stability data/systems/canopy_payload.toml`",
                   ["stability", "data/systems/canopy_payload.toml"]),
     "wind_kite": ("`kitejax simulate data/systems/wind_kite.toml` (60 s)",
@@ -48,7 +48,7 @@ COMMANDS = {
              "data/virtual/canopy_drop_60s/design.toml", "--free", *README_FIT_FREE,
              "--out", "{out}", "--quiet"]),
 }  # fmt: skip
-TARGETS = {"seed001": (1.5, None), "stability": (2.0, None),
+TARGETS = {"planar_1964": (1.5, None), "stability": (2.0, None),
            "wind_kite": (2.5, None), "fit": (4.0, 12.0)}  # fmt: skip
 
 

@@ -1,9 +1,9 @@
-"""Fit dCN_dalpha, C_T, m_ay and I_a of the seed-001 planar system from virtual records.
+"""Fit dCN_dalpha, C_T, m_ay and I_a of the 1964 report's planar system from virtual records.
 
 Two records of the 1964 report's worked example in SI (data/systems/
-seed001_dimensional.toml, released at alpha = 10 deg):
+planar_1964_si.toml, released at alpha = 10 deg):
 
-- the bundled `data/virtual/planar_seed001` (1.5 s: one damped swing), and
+- the bundled `data/virtual/planar_1964` (1.5 s: one damped swing), and
 - a longer one made here with `kitejax make-drop ... --t1 6` (same sensors, seed 2),
 
 each fitted from a start +-30 % off the truth, with the gyro bias `omega.bias[0]` free
@@ -37,7 +37,7 @@ from kitejax import (  # noqa: E402
 from kitejax.cli import main as cli  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BUNDLED = os.path.join(ROOT, "data", "virtual", "planar_seed001")
+BUNDLED = os.path.join(ROOT, "data", "virtual", "planar_1964")
 OUT = os.path.join(ROOT, "experiments", "out", "fit_planar")
 NAMES = ["dCN_dalpha", "C_T", "m_ay", "I_a"]
 
@@ -85,7 +85,7 @@ def main() -> int:
     code = cli(
         [
             "make-drop",
-            os.path.join(ROOT, "data", "systems", "seed001_dimensional.toml"),
+            os.path.join(ROOT, "data", "systems", "planar_1964_si.toml"),
             "--out",
             long_dir,
             "--seed",

@@ -254,7 +254,9 @@ def _on_jax_event(event: str, **kwargs) -> None:
         rec.cache_hits += 1
 
 
-def _listen_to_jax() -> None:
+def listen_to_jax() -> None:
+    """Count JAX's tracing, lowering and compilation events in the running recording
+    (imports JAX)."""
     global _listening
     if _listening:
         return
@@ -267,7 +269,10 @@ def _listen_to_jax() -> None:
 
 @contextlib.contextmanager
 def recording(
-    timings: bool | None = None, progress: bool = False, from_process_start: bool = False
+    timings: bool | None = None,
+    progress: bool = False,
+    from_process_start: bool = False,
+    listen: bool = True,
 ):
     """Record the stages of what runs inside; print the timings table to stderr at
     the end when `timings` (default: `KITEJAX_TIMINGS`), and progress lines while a
@@ -276,7 +281,9 @@ def recording(
     the program).
 
     Yields the `Recorder`; setting its `want_table` or calling `show_progress()` inside
-    decides later (after the command line is parsed).
+    decides later (after the command line is parsed). `listen=False` leaves JAX
+    unimported until `listen_to_jax()` is called (the command line's `--version` must
+    not load JAX).
     """
     global _active
     before = (process_age_s() or 0.0) if from_process_start else 0.0
@@ -285,8 +292,9 @@ def recording(
     previous, _active = _active, rec
     rec.start_progress()
     try:
-        with stage("import (JAX)"):
-            _listen_to_jax()
+        if listen:
+            with stage("import (JAX)"):
+                listen_to_jax()
         yield rec
     finally:
         rec.stop_progress()

@@ -313,7 +313,7 @@ def _run(sysb, y0b, ctrl, t0, t1, ts, chunk, controls_batched, kwargs):
     return _map_chunks(vm, sysb, y0b, ctrl, chunk, controls_batched)
 
 
-# Members per lock-step chunk by default: measured on a 2-core CPU (planar seed-001
+# Members per lock-step chunk by default: measured on a 2-core CPU (planar 1964-report
 # ensemble, experiments/bench_planar_ensemble.py), chunks of 500-1000 members keep a
 # chunk's stages in cache and ran 1.5-1.8x faster than one 10,000-member loop.
 _LOCKSTEP_CHUNK = 1000

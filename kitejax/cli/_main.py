@@ -29,7 +29,7 @@ import sys
 import textwrap
 import warnings
 
-from .._stages import recording, stage
+from .._stages import listen_to_jax, recording, stage
 
 __all__ = ["main"]
 
@@ -50,22 +50,22 @@ CLI_MODULES: dict[str, str] = {
 # Examples in each verb's --help (runnable from a clone: the files under data/).
 EXAMPLES: dict[str, tuple[str, ...]] = {
     "stability": (
-        "kitejax stability data/systems/seed001.toml",
+        "kitejax stability data/systems/planar_1964.toml",
         "kitejax stability data/systems/axisym_canopy_48kg.toml --json",
     ),
     "trim": (
-        "kitejax trim data/systems/seed001_dimensional.toml",
+        "kitejax trim data/systems/planar_1964_si.toml",
         "kitejax trim data/systems/canopy_payload.toml --json",
     ),
     "simulate": (
-        "kitejax simulate data/systems/seed001_dimensional.toml --out out/seed001",
+        "kitejax simulate data/systems/planar_1964_si.toml --out out/planar_1964",
         "kitejax simulate data/systems/wind_kite.toml --t1 5 --out out/wind_kite",
     ),
     "fit": (
         "kitejax fit data/virtual/descent_drop --system "
         "data/virtual/descent_drop/design.toml --out out/descent_fit --html",
-        "kitejax fit data/virtual/planar_seed001 --system "
-        "data/virtual/planar_seed001/system.toml --free dCN_dalpha I_a "
+        "kitejax fit data/virtual/planar_1964 --system "
+        "data/virtual/planar_1964/system.toml --free dCN_dalpha I_a "
         "'omega.bias[0]' --out out/planar_fit",
         "kitejax fit data/flights/prometheus-2022/"
         "2022-06-24-serial-6583-flight-0003-TeleMega.csv --system "
@@ -155,8 +155,8 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog=epilog(
             (
                 "kitejax --version",
-                "kitejax params data/systems/seed001.toml",
-                "kitejax stability data/systems/seed001.toml",
+                "kitejax params data/systems/planar_1964.toml",
+                "kitejax stability data/systems/planar_1964.toml",
                 "kitejax fit --help",
             ),
             None,
@@ -500,7 +500,10 @@ def main(argv: list[str] | None = None) -> int:
         interrupted_line,
     )
 
-    with interrupt_handling(), recording(from_process_start=argv is None) as rec:
+    with (
+        interrupt_handling(),
+        recording(from_process_start=argv is None, listen=False) as rec,
+    ):
         try:
             code = _main(argv, rec)
         except KeyboardInterrupt as e:
@@ -531,6 +534,7 @@ def _main(argv: list[str] | None, rec) -> int:
     with stage("import (JAX)"):
         import jax
 
+        listen_to_jax()
     jax.config.update("jax_enable_x64", True)
     from .._atomic import guard_outputs
     from ._cache import configure_cache

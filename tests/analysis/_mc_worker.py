@@ -31,7 +31,7 @@ N, SEED = 11, 7
 
 
 def run(**kw):
-    system = kj.load_system(ROOT / "data" / "systems" / "seed001.toml")
+    system = kj.load_system(ROOT / "data" / "systems" / "planar_1964.toml")
     y0 = system.initial_state(math.radians(10.0))
     design = kj.sample_design(VARS, N, SEED)
     return kj.run_montecarlo(system, y0, design, 0.0, 20.0, chunk_size=4,

@@ -27,7 +27,7 @@ from .test_ensemble import BASE, KS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(os.path.dirname(HERE))
-SEED001 = os.path.join(HERE, "..", "..", "data", "systems", "seed001.toml")
+SEED001 = os.path.join(HERE, "..", "..", "data", "systems", "planar_1964.toml")
 
 
 TS = jnp.linspace(0.0, 20.0, 41)

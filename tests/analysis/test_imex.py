@@ -71,7 +71,7 @@ def test_imex_agrees_with_the_explicit_solver_and_steps_over_the_axial_modes(nam
 
 
 def test_imex_rejects_a_system_without_a_split():
-    system = kj.load_system("data/systems/seed001.toml")
+    system = kj.load_system("data/systems/planar_1964.toml")
     with pytest.raises(ValueError, match="no vector_field_explicit"):
         kj.simulate(system, system.initial_state(0.1), 0.0, 0.1, solver=kj.imex_solver())
     with pytest.raises(ValueError, match="order"):

@@ -15,7 +15,7 @@ import kitejax as kj
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
-PLANAR = "data/systems/seed001.toml"
+PLANAR = "data/systems/planar_1964.toml"
 CANOPY = "data/systems/canopy_payload.toml"
 TS = jnp.linspace(0.0, 30.0, 61)
 OPTS = dict(ts=TS, rtol=1e-7, atol=1e-9)

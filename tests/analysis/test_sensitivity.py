@@ -45,7 +45,7 @@ def _planar_q(system, y0, names, qnames):
 
 
 def test_planar_swing_amplitude_against_fd():
-    system = kj.load_system(ROOT / "data" / "systems" / "seed001.toml")
+    system = kj.load_system(ROOT / "data" / "systems" / "planar_1964.toml")
     y0 = system.initial_state(math.radians(10.0))
     names = ["C_T", "dCN_dalpha", "release.alpha_deg"]
     qn = ["swing_amplitude_deg", "swing_max_deg", "descent_rate_mean"]
@@ -70,7 +70,7 @@ def test_planar_swing_amplitude_against_fd():
 
 @pytest.mark.slow
 def test_forward_equals_reverse_planar():
-    system = kj.load_system(ROOT / "data" / "systems" / "seed001.toml")
+    system = kj.load_system(ROOT / "data" / "systems" / "planar_1964.toml")
     y0 = system.initial_state(math.radians(10.0))
     names = ["C_T", "dCN_dalpha", "release.alpha_deg", "m_L", "I_a"]
     kw = dict(quantities=["swing_amplitude_deg"], ts=TS, **TOL)

@@ -10,7 +10,7 @@ from kitejax.cli._main import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 CANOPY = ROOT / "data/systems/canopy_payload.toml"
-PLANAR = ROOT / "data/systems/seed001_dimensional.toml"
+PLANAR = ROOT / "data/systems/planar_1964_si.toml"
 DROP = ROOT / "data/virtual/canopy_drop_60s"
 
 

@@ -12,7 +12,7 @@ import pytest
 from kitejax.cli._main import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-PLANAR = ROOT / "data" / "systems" / "seed001.toml"
+PLANAR = ROOT / "data" / "systems" / "planar_1964.toml"
 
 MC = f"""[montecarlo]
 system = "{PLANAR}"

@@ -18,7 +18,7 @@ from kitejax.config._system_file import load_system
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 AXISYM = ROOT / "data/systems/axisym_canopy_48kg.toml"
-SEED = ROOT / "data/systems/seed001.toml"
+SEED = ROOT / "data/systems/planar_1964.toml"
 
 
 def _run(capsys, argv):
@@ -160,7 +160,7 @@ def test_every_example_parses_and_names_bundled_files(example, capsys):
 @pytest.mark.parametrize(
     "example",
     [e for e in _examples() if e.split()[1] in ("params", "--version")]
-    + ["kitejax stability data/systems/seed001.toml"],
+    + ["kitejax stability data/systems/planar_1964.toml"],
 )
 def test_cheap_examples_run(example, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)

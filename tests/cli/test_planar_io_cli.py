@@ -32,14 +32,14 @@ def _load(text, path="sys.toml"):
 
 
 def test_bundled_files_load_and_agree(repo_root):
-    a = kj.load_system(repo_root / "data/systems/seed001.toml")
-    b = kj.load_system(repo_root / "data/systems/seed001_dimensional.toml")
+    a = kj.load_system(repo_root / "data/systems/planar_1964.toml")
+    b = kj.load_system(repo_root / "data/systems/planar_1964_si.toml")
     assert isinstance(a, kj.PlanarParachuteLoad) and not a.is_dimensional
     assert b.is_dimensional
     for name in kj.PLANAR_PARAMETER_NAMES:
         np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-7)
     assert float(a.dCN_dalpha) == -0.676 and float(a.m_L) == 93.204
-    pf = read_planar_file(kj.load_toml(repo_root / "data/systems/seed001.toml"))
+    pf = read_planar_file(kj.load_toml(repo_root / "data/systems/planar_1964.toml"))
     np.testing.assert_allclose(pf.initial, (np.radians(10.0), 0.0, 0.0, 1.0))
     assert pf.t1 == 60.0 and pf.n_save == 301
 
@@ -125,7 +125,7 @@ def test_both_or_neither_parameter_tables():
 
 
 def test_cli_stability_json(repo_root, capsys):
-    path = str(repo_root / "data/systems/seed001.toml")
+    path = str(repo_root / "data/systems/planar_1964.toml")
     assert main(["stability", path, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     system = kj.load_system(path)
@@ -138,7 +138,7 @@ def test_cli_stability_json(repo_root, capsys):
     assert main(["stability", path]) == 0
     text = capsys.readouterr().out
     assert "a = 608.793" in text and "STABLE" in text and "-0.223651" in text
-    assert main(["trim", str(repo_root / "data/systems/seed001_dimensional.toml")]) == 0
+    assert main(["trim", str(repo_root / "data/systems/planar_1964_si.toml")]) == 0
     assert "36.00267" in capsys.readouterr().out
 
 

@@ -16,8 +16,8 @@ from kitejax.cli._cache import cache_dir
 from kitejax.cli._main import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-PLANAR = ROOT / "data" / "virtual" / "planar_seed001"
-SEED = ROOT / "data" / "systems" / "seed001.toml"
+PLANAR = ROOT / "data" / "virtual" / "planar_1964"
+SEED = ROOT / "data" / "systems" / "planar_1964.toml"
 
 
 def _run(args, env):

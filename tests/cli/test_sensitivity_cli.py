@@ -15,7 +15,7 @@ import kitejax as kj
 from kitejax.cli._main import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-PLANAR = ROOT / "data" / "systems" / "seed001.toml"
+PLANAR = ROOT / "data" / "systems" / "planar_1964.toml"
 
 SENS = f"""[sensitivity]
 system = "{PLANAR}"

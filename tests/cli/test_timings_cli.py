@@ -27,7 +27,7 @@ def _table(stderr: str) -> dict[str, float]:
 def test_timings_add_up_to_the_wall_time_of_the_process(repo_root, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(repo_root), KITEJAX_CACHE_DIR=str(tmp_path))
     argv = [sys.executable, "-m", "kitejax.cli", "--timings", "trim",
-            "data/systems/seed001.toml"]  # fmt: skip
+            "data/systems/planar_1964.toml"]  # fmt: skip
     t0 = time.perf_counter()
     p = subprocess.run(argv, cwd=repo_root, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -46,7 +46,7 @@ def test_timings_add_up_to_the_wall_time_of_the_process(repo_root, tmp_path):
 def test_timings_after_the_verb_or_from_the_environment(
     where, capsys, monkeypatch, repo_root
 ):
-    argv = ["stability", str(repo_root / "data/systems/seed001.toml"), "--no-cache"]
+    argv = ["stability", str(repo_root / "data/systems/planar_1964.toml"), "--no-cache"]
     if where == "after":
         argv.append("--timings")
     else:
@@ -60,7 +60,7 @@ def test_timings_after_the_verb_or_from_the_environment(
 
 def test_no_table_without_the_flag(capsys, monkeypatch, repo_root):
     monkeypatch.delenv("KITEJAX_TIMINGS", raising=False)
-    system = str(repo_root / "data/systems/seed001.toml")
+    system = str(repo_root / "data/systems/planar_1964.toml")
     assert main(["trim", system, "--no-cache"]) == 0
     assert "timings (" not in capsys.readouterr().err
 

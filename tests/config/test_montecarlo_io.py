@@ -11,7 +11,7 @@ from kitejax.config._montecarlo import load_montecarlo
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 MC_FILE = ROOT / "data" / "systems" / "canopy_payload_mc.toml"
-PLANAR = ROOT / "data" / "systems" / "seed001.toml"
+PLANAR = ROOT / "data" / "systems" / "planar_1964.toml"
 
 TRUNC = 'distribution = "truncated-normal"'
 GOOD = f"""[montecarlo]

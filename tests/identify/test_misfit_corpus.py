@@ -5,7 +5,7 @@ naming the channel), never a clean convergence. And the converse: the bundled
 virtual records fitted with the right model raise no alarm.
 
 The fast cases use the first 0.6 s of the bundled planar record
-(`data/virtual/planar_seed001`, four channels with stated sigmas) and share one
+(`data/virtual/planar_1964`, four channels with stated sigmas) and share one
 compilation per free set; the canopy cases (`data/virtual/canopy_drop_60s`) are
 slow."""
 
@@ -26,7 +26,7 @@ from kitejax.identify._fit import FitRecord, FitWarning, fit
 from kitejax.logs._channel_map import load_log
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-PLANAR = ROOT / "data" / "virtual" / "planar_seed001"
+PLANAR = ROOT / "data" / "virtual" / "planar_1964"
 CANOPY = ROOT / "data" / "virtual" / "canopy_drop_60s"
 WINDOW = 0.6  # s of the planar record (its first swing)
 FREE = ["C_T", "omega.bias[0]"]

@@ -77,7 +77,7 @@ def test_report_never_overwrites_inputs(small_fit, tmp_path):
 
 
 PLANAR = os.path.join(
-    os.path.dirname(__file__), "..", "..", "data", "virtual", "planar_seed001"
+    os.path.dirname(__file__), "..", "..", "data", "virtual", "planar_1964"
 )
 
 

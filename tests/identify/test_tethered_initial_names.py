@@ -134,7 +134,7 @@ def test_canopy_kind_unchanged():
     ]  # fmt: skip
     with pytest.raises(ValueError, match="no body with prefix 'bp.'"):
         resolve_parameters(canopy, REC, ["y0.bp.attitude[0]"])
-    planar = kj.load_system(str(SYSTEMS / "seed001.toml"))
+    planar = kj.load_system(str(SYSTEMS / "planar_1964.toml"))
     with pytest.raises(ValueError, match="has no attitude quaternion"):
         resolve_parameters(planar, REC, ["y0.attitude[0]"])
 

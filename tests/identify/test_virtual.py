@@ -237,7 +237,7 @@ def test_bad_inputs():
 
 def test_make_drop_cli_regenerates_bit_exactly(tmp_path, repo_root, capsys):
     sensors = repo_root / "data/virtual/sources/planar_sensors.toml"
-    system = repo_root / "data/systems/seed001_dimensional.toml"
+    system = repo_root / "data/systems/planar_1964_si.toml"
     out = tmp_path / "drop"
     argv = ["make-drop", str(system), "--out", str(out), "--seed", "5", "--t1", "0.2",
             "--sensors", str(sensors)]  # fmt: skip
@@ -257,9 +257,9 @@ def test_make_drop_cli_regenerates_bit_exactly(tmp_path, repo_root, capsys):
 
 
 def test_bundled_planar_record_matches_its_readme_command(repo_root):
-    folder = repo_root / "data/virtual/planar_seed001"
+    folder = repo_root / "data/virtual/planar_1964"
     readme = (folder / "README.md").read_text()
-    assert "kitejax make-drop data/systems/seed001_dimensional.toml" in readme
+    assert "kitejax make-drop data/systems/planar_1964_si.toml" in readme
     log = load_log(folder)
     assert set(log.names()) == {"theta", "omega", "descent_rate", "horizontal_speed"}
     truth = json.loads((folder / "truth.json").read_text())
@@ -274,7 +274,7 @@ def _readme_command(folder):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["planar_seed001", "canopy_drop_60s"])
+@pytest.mark.parametrize("name", ["planar_1964", "canopy_drop_60s"])
 def test_bundled_records_regenerate_bit_exactly(name, repo_root, tmp_path):
     """Each bundled record's README command, run again, writes identical files."""
     folder = repo_root / "data/virtual" / name
@@ -348,7 +348,7 @@ def test_scenario_errors(tmp_path, repo_root, capsys):
     sensors = (repo_root / "data/virtual/sources/planar_sensors.toml").read_text()
     bad = tmp_path / "s.toml"
     bad.write_text(sensors + "\n[scenario]\nfoo = 1\n")
-    system = str(repo_root / "data/systems/seed001_dimensional.toml")
+    system = str(repo_root / "data/systems/planar_1964_si.toml")
     out = str(tmp_path / "o")
     assert main(["make-drop", system, "--out", out, "--sensors", str(bad)]) == 2
     assert "[scenario] holds t1 and tables" in capsys.readouterr().err

@@ -413,7 +413,7 @@ def test_check_log_on_a_log_built_in_python():
 def test_the_planar_record_in_ms_declared_as_seconds_warns(tmp_path):
     """The planar drop's outputs (an angle at 500 Hz, a rate at 1 kHz) logged with a
     millisecond clock read as seconds: a 2-s and a 1-s 'attitude sensor'."""
-    d = _virtual(tmp_path, "planar_seed001", columns={"time": 1000.0})
+    d = _virtual(tmp_path, "planar_1964", columns={"time": 1000.0})
     _, found = _load(d)
     by = {m.split("interval of ")[1].split(" is")[0]: m for m in found}
     assert set(by) == {"'theta'", "'omega'"}, found

@@ -82,7 +82,7 @@ def test_tethered_and_descent_units_and_groups():
 
 
 def test_values_are_the_files_values():
-    path = ROOT / "data/systems/seed001.toml"
+    path = ROOT / "data/systems/planar_1964.toml"
     with open(path, "rb") as f:
         raw = tomllib.load(f)["parameters"]
     _, system = _load(path)
@@ -113,7 +113,7 @@ def test_initial_state_names_are_the_ones_a_fit_accepts():
 
     for path in (ROOT / "data/systems/canopy_payload.toml",
                  ROOT / "data/systems/wind_kite.toml",
-                 ROOT / "data/systems/seed001.toml"):  # fmt: skip
+                 ROOT / "data/systems/planar_1964.toml"):  # fmt: skip
         _, system = _load(path)
         n = len(system.state_names())
         for s in free_names(system).initial_state:

@@ -268,12 +268,12 @@ def test_vmap_over_parameter_sets_equals_loop(seed):
 
 @pytest.mark.slow
 def test_experiment_reproduces_report_table(repo_root, tmp_path):
-    """The seed-001 experiment runs end to end; every printed number that differs
+    """The 1964-report experiment runs end to end; every printed number that differs
     beyond the report's rounding has a stated cause."""
     import csv
     import runpy
 
-    mod = runpy.run_path(str(repo_root / "experiments" / "seed001_stability.py"))
+    mod = runpy.run_path(str(repo_root / "experiments" / "planar_1964_stability.py"))
     assert mod["main"](["--out", str(tmp_path)]) == 0
     with open(tmp_path / "table.csv", newline="") as f:
         rows = list(csv.DictReader(f))

@@ -1,4 +1,4 @@
-"""Reproduce the 1964 report's worked example (seed 001, section VI) with kitejax.
+"""Reproduce the 1964 report's worked example (section VI) with kitejax.
 
 Prints a table of every number the report prints (the derivation of the eq 62 inputs,
 eq 62 itself, the coefficients of eqs 63 and 65, eq 63a and its Routh test, the roots of
@@ -8,8 +8,8 @@ one that differs beyond the report's rounding, its cause. Writes the table (text
 CSV) and a figure of alpha + beta against tau: nonlinear simulation (eqs 22-24), linear
 closed form (eqs 47-52), the report's eq 70 and Table 1.
 
-Usage: `python experiments/seed001_stability.py [--out DIR]`
-(default `experiments/out/seed001_stability/`).
+Usage: `python experiments/planar_1964_stability.py [--out DIR]`
+(default `experiments/out/planar_1964_stability/`).
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def eq70(tau, c):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--out", default=os.path.join("experiments", "out", "seed001_stability")
+        "--out", default=os.path.join("experiments", "out", "planar_1964_stability")
     )
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
