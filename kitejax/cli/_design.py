@@ -97,7 +97,9 @@ def add_design_parser(sub) -> argparse.ArgumentParser:
     )
     d.add_argument("--alpha", type=float, nargs=2, default=None,
                    metavar=("MIN", "MAX"), help="alpha1 limits (deg)")  # fmt: skip
-    d.add_argument("--bank", type=float, default=None, help="largest |roll| deg")
+    d.add_argument(
+        "--bank", type=float, default=None, help="largest sideways swing |gamma| (deg)"
+    )
     d.add_argument("--tension", type=float, nargs=2, default=None,
                    metavar=("MIN", "MAX"), help="tether tension limits (N)")  # fmt: skip
     d.add_argument("--candidates", default=None, help="candidate sensors (TOML)")

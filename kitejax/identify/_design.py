@@ -215,7 +215,8 @@ class Envelope:
 
     - `airspeed`: `(min, max)` (m/s) at the canopy's centre of pressure.
     - `alpha1`: `(min, max)` (rad) of the canopy's flow angle `alpha1`.
-    - `bank`: largest |roll angle| (rad, 3-2-1 Euler).
+    - `bank`: largest sideways swing |gamma| (rad) of the seed angles
+      `(theta, gamma, phi)` (the canopy's bank over its koush).
     - `min_altitude`: lowest altitude above ground (m).
     - `tension`: `(min, max)` (N) of the first tether's tension (tethered kinds;
       `min` 0 keeps the tether taut).
@@ -264,14 +265,14 @@ class Envelope:
 
 
 def _envelope_values(system, ts, ys, controls, keys) -> dict[str, jax.Array]:
-    """The envelope quantities along a trajectory (`bank` = |roll|)."""
+    """The envelope quantities along a trajectory (`bank` = |gamma|)."""
 
     def one(t, y):
         o = system.outputs(t, y, controls)
         out = {}
         for k in keys:
-            if k == "bank":
-                out[k] = jnp.abs(o["euler321"][2])
+            if k == "bank":  # the sideways swing gamma of the seed angles
+                out[k] = jnp.abs(o["seed_angles"][1])
             else:
                 out[k] = jnp.reshape(o[k], ())
         return out

@@ -171,7 +171,7 @@ def test_designed_schedule_flown_again_honours_limits_and_envelope(setup):
     traj = kj.simulate(system, jnp.asarray(y0), 0.0, T, ts=jnp.asarray(ts),
                        controls=res.controls, rtol=1e-9, atol=1e-11)  # fmt: skip
     out = jax.vmap(lambda t, y: system.outputs(t, y, res.controls))(traj.ts, traj.ys)
-    bank = np.abs(np.asarray(out["euler321"])[:, 2])
+    bank = np.abs(np.asarray(out["seed_angles"])[:, 1])
     alt = np.asarray(out["altitude"])
     v = np.asarray(out["airspeed"])
     assert bank.max() < math.radians(25.0)
