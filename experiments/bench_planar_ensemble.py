@@ -1,4 +1,5 @@
-"""Benchmark: the planar 1964-report ensemble (10,000 members) against compiled scalar code.
+"""Benchmark: the planar 1964-report ensemble (10,000 members) against compiled scalar
+code.
 
 The system of `data/systems/planar_1964.toml` in SI (the report's scales r = 0.762 m,
 rho = 1.2256 kg/m^3, g = 9.8054 m/s^2), members with C_T and dCN_dalpha spread 5 %

@@ -1,4 +1,5 @@
-"""Fit dCN_dalpha, C_T, m_ay and I_a of the 1964 report's planar system from virtual records.
+"""Fit dCN_dalpha, C_T, m_ay and I_a of the 1964 report's planar system from virtual
+records.
 
 Two records of the 1964 report's worked example in SI (data/systems/
 planar_1964_si.toml, released at alpha = 10 deg):

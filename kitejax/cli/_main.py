@@ -103,7 +103,8 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
 # The exit codes every verb uses (docs/cli/exit-codes.md); 3 is the fit's alone.
 EXIT_CODES: tuple[tuple[int, str], ...] = (
     (0, "success"),
-    (1, "a fit that did not converge, or a simulation that failed"),
+    (1, "a fit that did not converge, a simulation that failed, or a design whose "
+     "best schedule still leaves the flight envelope"),
     (2, "bad input, or an error reading or writing a file (one line on stderr)"),
     (3, "the fit converged but its model does not explain the data (a misfit); "
      "--allow-misfit turns it into 0"),
