@@ -216,8 +216,9 @@ def _aero(doc: TomlDoc):
                     arr[i, k] = w
                 else:
                     raise doc.error(
-                        f"monomial '{name}' is not in the paper's {key} structure (alpha "
-                        f"powers 0..{n - 1} times delta powers 0..{n - 1}"
+                        f"monomial '{name}' is not in the wind-kite paper's {key} "
+                        f"structure (alpha powers 0..{n - 1} times delta powers "
+                        f"0..{n - 1}"
                         + (", plus b2" if key == "C_x" else "")
                         + '); use model = "polynomial" for other terms',
                         f"aero.{key}",

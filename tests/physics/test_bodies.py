@@ -209,7 +209,7 @@ def test_apparent_mass_preset_contents(preset, names):
     mirrors = [_mirror(2)] + ([_mirror(1)] if preset == "two_plane" else [])
     for T in mirrors:
         np.testing.assert_array_equal(T @ L @ T, L)
-    if preset == "one_plane":  # the seed's matrix is not symmetric about x-z
+    if preset == "one_plane":  # the paper's matrix is not symmetric about x-z
         assert not np.array_equal(_mirror(1) @ L @ _mirror(1), L)
     for n in set(LAMBDA_NAMES) - set(names):
         with pytest.raises(ValueError, match=f"{n} is zero by symmetry"):
