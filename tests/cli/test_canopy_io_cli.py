@@ -62,7 +62,8 @@ def _replace(text, old, new):
         ("lambda_22 = 17.97", "lambda_77 = 1.0", r"key 'apparent_mass.lambda_77'"),
         ('preset = "one-plane"', 'preset = "three-plane"', r"must be one of"),
         ("a1 = -1.0", "a5 = -1.0",
-         r"key 'aero.C_x.a5': monomial 'a5' is not in the wind-kite paper's C_x structure"),
+         r"key 'aero.C_x.a5': monomial 'a5' is not in the wind-kite paper's C_x "
+         r"structure"),
         ("a1 = -1.0", "x1 = -1.0", r"key 'aero.C_x.x1': bad monomial name 'x1'"),
         ("S = 30.0", "S = 0.0", r"key 'aero.S': must be > 0, got 0.0"),
         ("S = 30.0", "S = 30.0\nspan = 8.0", r"unknown key 'span'"),
