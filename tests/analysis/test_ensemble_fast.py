@@ -203,7 +203,7 @@ def test_lockstep_bad_options():
         simulate_ensemble(
             sysb, Y0S, 0.0, 1.0, ts=jnp.array([0.0, 2.0]), method="lockstep"
         )
-    with pytest.raises(ValueError, match="method must be 'vmap' or 'lockstep'"):
+    with pytest.raises(ValueError, match="method must be 'auto', 'vmap', 'lockstep'"):
         simulate_ensemble(sysb, Y0S, 0.0, 1.0, method="rk4")
 
 
