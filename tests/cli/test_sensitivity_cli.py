@@ -58,7 +58,10 @@ def test_study_writes_outputs(tmp_path, sens_file, capsys):
                      atol=1e-9)  # fmt: skip
     amp = float(kj.quantities(system, tr, 0.0)["swing_amplitude_deg"])
     at_high = r["tornado"]["at_high"]["swing_amplitude_deg"]["release.alpha_deg"]
-    np.testing.assert_allclose(at_high, amp, rtol=1e-9)
+    # The study's ensemble picks the lock-step Dormand-Prince solver and this run is
+    # diffrax's Tsit5, both at rtol 1e-7: they agree to the solver tolerance, not to
+    # rounding.
+    np.testing.assert_allclose(at_high, amp, rtol=1e-6)
     assert r["tornado"]["nominal"]["swing_amplitude_deg"] < at_high
 
 
