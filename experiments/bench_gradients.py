@@ -102,7 +102,7 @@ def main():
     res["forward_simulation"] = dict(wall_s=t_fwd, cpu_s=c_fwd, compile_s=first - t_fwd,
                                      steps=steps)  # fmt: skip
 
-    # Reverse mode. Measured on this machine (issue 11): diffrax's checkpoint count
+    # Reverse mode. Measured on this machine: diffrax's checkpoint count
     # (default ~sqrt(2 max_steps) = 446; 64 or 4096 explicitly) changed nothing beyond
     # noise; a smaller max_steps bound and leaving out the ground-impact event (which
     # the 60 s run from 1000 m never reaches) each took ~25 % off.

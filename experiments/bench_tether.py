@@ -1,6 +1,6 @@
 """Cost of the lumped-mass thread per simulated second against N and EA, explicit
 (Tsit5, Dopri5 with PID step control) against implicit (Kvaerno5), and the real-time
-factor of the seed-000 wind-kite system with a 10-segment thread.
+factor of the wind-kite system of the paper with a 10-segment thread.
 
 Case: a 5 kg body on a 20 m thread from a ground anchor, swinging in a 6 m/s wind
 (drag on the thread and the body), 2 s simulated, rtol = atol = 1e-6. Wall times are of

@@ -1,7 +1,7 @@
 """Cost of the lumped-mass thread per simulated second against N and EA for an explicit
 (Tsit5), an implicit (Kvaerno5) and an IMEX (KenCarp4, thread tensions implicit)
 solver, with the error of each against a tight reference; the real-time factor of the
-seed-000 wind-kite system with a 10-segment thread; wind-kite ensembles of 64-1000
+wind-kite system of the paper with a 10-segment thread; wind-kite ensembles of 64-1000
 members: vmapped IMEX KenCarp4 and lock-step DP5 (baselines) against the lock-step
 batched W-method (`simulate_ensemble(method="lockstep_w")`), with the error of a few
 members against single Tsit5 runs at rtol 1e-10.
@@ -162,7 +162,7 @@ ENSEMBLE_METHODS = (
     ("vmap, IMEX KenCarp4", dict(solver=kj.imex_solver(4))),
     ("vmap, W-method RosenbrockW", dict(solver=kj.RosenbrockW())),
     ("lockstep DP5 (explicit)", dict(method="lockstep")),
-    # issue 11, kitelock: the lock-step batched W-method
+    # the lock-step batched W-method
     ("lockstep W ROS34PW2", dict(method="lockstep_w")),
 )
 N_CHECK = 3  # members checked against a tight single-trajectory reference

@@ -1,4 +1,4 @@
-"""Apparent masses of a round canopy from a virtual drop (issue 10 acceptance).
+"""Apparent masses of a round canopy from a virtual drop.
 
 The record `data/virtual/axisym_drop/` (an axisymmetric canopy with a 48 kg payload
 released with an 18 deg swing in a steady wind, made with `kitejax make-drop`) is

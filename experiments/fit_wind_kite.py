@@ -1,5 +1,5 @@
-"""Apparent masses and aerodynamic weights of the seed-000 wind kite from a virtual
-record (issue 9: identification on the tethered systems).
+"""Apparent masses and aerodynamic weights of the wind-kite paper's wind kite from a
+virtual record (identification on the tethered systems).
 
 The record `data/virtual/wind_kite/` (the main parachute on a 30 m rigid link towing
 its braking parachute, released at the straight-glide trim, a brake step and steering

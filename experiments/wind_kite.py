@@ -1,4 +1,4 @@
-"""The seed-000 wind-kite system (data/systems/wind_kite.toml) in its power-law wind
+"""The wind-kite system of the paper (data/systems/wind_kite.toml) in its power-law wind
 profile with the bundled manoeuvres (a delta step 20-30 s, a deltaDelta turn 40-55 s),
 with the three tether models side by side: the weightless rigid link (seed eq 4), the
 weightless elastic link and the 10-segment lumped-mass thread (seed eq 6).
@@ -102,7 +102,7 @@ def main():
     ax.set_xlabel("t (s)")
     ax.set_ylabel("deg")
     ax.legend(fontsize=6, ncol=2)
-    fig.suptitle("seed-000 wind kite: delta step 20-30 s, deltaDelta turn 40-55 s")
+    fig.suptitle("wind kite: delta step 20-30 s, deltaDelta turn 40-55 s")
     fig.tight_layout()
     fig.savefig(OUT / "wind_kite.png", dpi=110)
     plt.close(fig)

@@ -1,4 +1,4 @@
-"""256 wind kites in one `simulate_ensemble` call: the seed-000 system of
+"""256 wind kites in one `simulate_ensemble` call: the wind-kite paper's system of
 data/systems/wind_kite.toml with the weightless elastic link, 16 tether stiffnesses EA
 (2e4 .. 2e6 N, log-spaced) x 16 reference wind speeds (1 .. 10 m/s at 10 m, power law),
 each released at the bundled straight-glide trim (attitudes and ground velocity of the

@@ -280,7 +280,7 @@ def _canopy_batch():
 
 
 def test_lockstep_field_runs_on_prepared_members():
-    # Issue 11: the lock-step field runs on each member's `prepare()` (mass matrices
+    # The lock-step field runs on each member's `prepare()` (mass matrices
     # and their Cholesky factor once per solve, before the time loop), with the
     # system's values exactly.
     from kitejax.analysis._ensemble import _batched_functions, _prepared

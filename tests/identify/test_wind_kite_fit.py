@@ -1,4 +1,4 @@
-"""Identification on the seed-000 wind kite: the bundled virtual record
+"""Identification on the wind-kite paper's wind kite: the bundled virtual record
 `data/virtual/wind_kite/` and the yaw-excited `data/virtual/wind_kite_yaw/` fitted from
 the design values of their `design.toml` (5-15 % off the truth), every estimate
 compared with `truth.json` (3 standard errors; lambda_16 by its profile likelihood).
