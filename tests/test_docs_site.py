@@ -71,7 +71,7 @@ def test_every_benchmark_script_can_write_its_table():
     for script in sorted((ROOT / "experiments").glob("bench_*.py")):
         src = script.read_text(encoding="utf-8")
         assert '"--write-docs"' in src, script.name
-        assert any(f'write_docs({q}{script.stem}{q}' in src for q in "\"'"), script.name
+        assert any(f"write_docs({q}{script.stem}{q}" in src for q in "\"'"), script.name
 
 
 def test_write_docs_replaces_only_its_block(tmp_path):
