@@ -1,3 +1,4 @@
+import gc
 import os
 import pathlib
 import tempfile
@@ -22,6 +23,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("manual") is not None:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drop JAX's in-memory compiled programs after each test module: a worker that
+    runs hundreds of modules would otherwise keep every program it compiled (several
+    GB on the slow cases, two workers on a 24 GB machine). The persistent cache on disk
+    keeps recompiles cheap."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 @pytest.fixture

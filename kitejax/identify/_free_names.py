@@ -67,23 +67,18 @@ class FreeNames(NamedTuple):
 
 def initial_state_entries(system: AbstractSystem) -> list[InitialStateEntry]:
     """The initial-state names of `system` in state order: `"y0.<state>"` where the
-    state has its own name, `"y0[i]"` otherwise, and the start attitude as the three
-    rotation angles `"y0.attitude[0..2]"` in place of a rigid body's quaternion."""
+    state has its own name, `"y0[i]"` otherwise, and each rigid body's start attitude
+    as the three rotation angles `"y0.<prefix>attitude[0..2]"` in place of its
+    quaternion (`"y0.attitude[k]"` for the main body, `"y0.bp.attitude[k]"` for a
+    braking parachute)."""
     aliases = {i: a for a, i in _state_aliases(system).items()}
-    qs = system.attitude_slice()
+    quats = {qs.start: (prefix, qs) for prefix, qs in system.attitude_slices().items()}
+    in_quat = {i for _, qs in quats.values() for i in range(qs.start, qs.stop)}
     out = []
     for i, label in enumerate(system.state_names()):
-        if qs is not None and qs.start <= i < qs.stop:
-            if i == qs.start:
-                out += [
-                    InitialStateEntry(
-                        f"y0.attitude[{k}]",
-                        "rad",
-                        f"start attitude: rotation about body {'xyz'[k]} from the "
-                        f"scenario's attitude",
-                    )
-                    for k in range(3)
-                ]
+        if i in quats:
+            out += _attitude_entries(quats[i][0])
+        if i in in_quat:
             continue
         m = _LABEL.match(label.strip())
         what, unit = m["name"], m["unit"] or "1"
@@ -94,6 +89,19 @@ def initial_state_entries(system: AbstractSystem) -> list[InitialStateEntry]:
             text = f"{prefix}: {text}"
         out.append(InitialStateEntry(name, unit, f"initial {text}"))
     return out
+
+
+def _attitude_entries(prefix: str) -> list[InitialStateEntry]:
+    body = f"{prefix.rstrip('.')}: " if prefix else ""
+    return [
+        InitialStateEntry(
+            f"y0.{prefix}attitude[{k}]",
+            "rad",
+            f"{body}start attitude: rotation about body {'xyz'[k]} from the "
+            f"scenario's attitude",
+        )
+        for k in range(3)
+    ]
 
 
 def state_units(system: AbstractSystem) -> dict[str, str]:

@@ -785,6 +785,7 @@ def test_ensemble_vmap_equals_loop_and_no_retrace():
         controls=CTRL0,
         rtol=1e-10,
         atol=1e-10,
+        method="vmap",
     )
     for b in range(3):
         tr = sim_main(

@@ -413,7 +413,9 @@ def test_ensemble_over_tether_parameters_equals_loop():
     batched = kj.batch_parameters(system, names, values)
     y0 = _kite_y0(system)
     ts = jnp.linspace(0.0, 0.4, 5)
-    ens = kj.simulate_ensemble(batched, y0, 0.0, 0.4, ts=ts, rtol=1e-9, atol=1e-9)
+    ens = kj.simulate_ensemble(
+        batched, y0, 0.0, 0.4, ts=ts, rtol=1e-9, atol=1e-9, method="vmap"
+    )
     for b in range(3):
         one = kj.simulate(
             system.with_parameters(names, values[b]),

@@ -95,7 +95,7 @@ def test_elastic_wind_kite_ensemble_equals_loop():
     batched = kj.batch_parameters(case.system, names, values)
     ts = jnp.linspace(0.0, 0.5, 6)
     kw = dict(ts=ts, controls=CTRL, rtol=1e-9, atol=1e-9, max_steps=20_000)
-    ens = kj.simulate_ensemble(batched, case.y0, 0.0, 0.5, **kw)
+    ens = kj.simulate_ensemble(batched, case.y0, 0.0, 0.5, method="vmap", **kw)
     assert bool(jnp.all(ens.success))
     for b in range(values.shape[0]):
         one = kj.simulate(case.system.with_parameters(names, values[b]), case.y0, 0.0,
