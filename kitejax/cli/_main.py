@@ -148,6 +148,24 @@ def _system_command(command: str, args: argparse.Namespace) -> int:
     return int(handler(system, doc, args) or 0)
 
 
+def _add_system_parsers(sub) -> None:
+    """The verbs that take one system file: `stability`, `trim`, `simulate`."""
+    st = sub.add_parser("stability", help="equilibrium, linearisation and modes")
+    st.add_argument("file", help="system file (TOML)")
+    st.add_argument("--json", action="store_true", help="print one JSON object")
+
+    tr = sub.add_parser("trim", help="equilibrium (trim) state of a system")
+    tr.add_argument("file", help="system file (TOML)")
+    tr.add_argument("--json", action="store_true", help="print one JSON object")
+
+    si = sub.add_parser("simulate", help="integrate the nonlinear equations")
+    si.add_argument("file", help="system file (TOML)")
+    si.add_argument("--out", default=None, help="output folder (default: ./out/<name>)")
+    si.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
+    si.add_argument("--no-plot", action="store_true", help="skip the figure")
+    _add_force(si)
+
+
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="kitejax",
@@ -170,22 +188,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="print the versions of kitejax, JAX and diffrax and exit",
     )
     sub = p.add_subparsers(dest="command", required=True)
-
-    st = sub.add_parser("stability", help="equilibrium, linearisation and modes")
-    st.add_argument("file", help="system file (TOML)")
-    st.add_argument("--json", action="store_true", help="print one JSON object")
-
-    tr = sub.add_parser("trim", help="equilibrium (trim) state of a system")
-    tr.add_argument("file", help="system file (TOML)")
-    tr.add_argument("--json", action="store_true", help="print one JSON object")
-
-    si = sub.add_parser("simulate", help="integrate the nonlinear equations")
-    si.add_argument("file", help="system file (TOML)")
-    si.add_argument("--out", default=None, help="output folder (default: ./out/<name>)")
-    si.add_argument("--t1", type=float, default=None, help="end time (overrides file)")
-    si.add_argument("--no-plot", action="store_true", help="skip the figure")
-    _add_force(si)
-
+    _add_system_parsers(sub)
     fi = sub.add_parser("fit", help="fit free parameters to a flight log")
     fi.add_argument(
         "log",
