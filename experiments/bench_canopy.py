@@ -103,7 +103,9 @@ def main():
     vals = np.asarray(p0)[None, :] * rng.uniform(0.9, 1.1, (B, len(names)))
     sysb = kj.batch_parameters(system, names, vals)
     ens = eqx.filter_jit(
-        lambda sb: kj.simulate_ensemble(sb, y0, 0.0, 60.0, ts=ts, controls=ctrl)
+        lambda sb: kj.simulate_ensemble(
+            sb, y0, 0.0, 60.0, ts=ts, controls=ctrl, method="vmap"
+        )
     )
     t_ens_first, t_ens = _time(ens, sysb, repeats=3)
     assert bool(np.all(np.asarray(ens(sysb).success)))
@@ -117,7 +119,7 @@ def main():
     t_loop = time.perf_counter() - t0
     chunked = eqx.filter_jit(
         lambda sb: kj.simulate_ensemble(
-            sb, y0, 0.0, 60.0, ts=ts, controls=ctrl, chunk_size=8
+            sb, y0, 0.0, 60.0, ts=ts, controls=ctrl, chunk_size=8, method="vmap"
         )  # fmt: skip
     )
     _, t_chunk = _time(chunked, sysb, repeats=3)
