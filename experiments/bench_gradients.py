@@ -138,7 +138,7 @@ def main():
     loss_j = jax.jit(loss_of(system))
     (g_fd, n_calls), t_fd, c_fd = _fd_timed(lambda: central_fd(loss_j, p5))
     ref = grads[next(iter(grads))]
-    res["reverse_grad: central differences (rel step 1e-6)"] = dict(
+    res["gradient: central differences (rel step 1e-6)"] = dict(
         wall_s=t_fd, cpu_s=c_fd, ratio_to_forward_wall=t_fd / t_fwd,
         ratio_to_forward_cpu=c_fd / c_fwd, calls=n_calls,
         max_rel_diff_to_reverse=float(np.max(np.abs(np.asarray(g_fd) - ref)
