@@ -364,6 +364,17 @@ def _summary(bad: list[ChannelAdequacy]) -> str:
     return text
 
 
+def row_cells(r: ChannelAdequacy) -> tuple[str, str, str]:
+    """The stated sigma, the RMS ratio (`*`: to the noise floor) and the verdict of one
+    component, as the adequacy tables print them."""
+    stated = "-" if r.sigma_stated is None else f"{r.sigma_stated:.3g}"
+    ratio = f"{r.ratio:.3g}" + ("*" if r.sigma_stated is None else "")
+    verdict = "explained" if r.explained else "NOT EXPLAINED"
+    if r.coloured and r.explained:
+        verdict += " (coloured)"
+    return stated, ratio, verdict
+
+
 def format_adequacy(adq: Adequacy) -> str:
     """The adequacy table printed by `kitejax fit`: per component the RMS, the stated
     and the fitted noise, RMS over the stated (or the noise floor, marked `*`), R^2,
@@ -375,11 +386,7 @@ def format_adequacy(adq: Adequacy) -> str:
     )
     lines = [head, "-" * len(head)]
     for r in adq.rows:
-        stated = "-" if r.sigma_stated is None else f"{r.sigma_stated:.3g}"
-        ratio = f"{r.ratio:.3g}" + ("*" if r.sigma_stated is None else "")
-        verdict = "explained" if r.explained else "NOT EXPLAINED"
-        if r.coloured and r.explained:
-            verdict += " (coloured)"
+        stated, ratio, verdict = row_cells(r)
         lines.append(
             f"{r.label:<{w}}  {r.rms:>10.3g}  {stated:>10}  {r.sigma_fit:>10.3g}  "
             f"{ratio:>10}  {r.r2:>8.3g}  {r.tic:>6.2g}  {r.lag1:>6.2f}  {verdict}"

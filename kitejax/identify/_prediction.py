@@ -23,6 +23,7 @@ from ._adequacy import (
     _severity,
     _summary,
     component_adequacy,
+    row_cells,
     stated_sigma,
 )
 from ._validate import Validation
@@ -84,14 +85,9 @@ def format_prediction_adequacy(adq: Adequacy) -> str:
     )
     lines = [head, "-" * len(head)]
     for r in adq.rows:
-        stated = "-" if r.sigma_stated is None else f"{r.sigma_stated:.3g}"
-        ratio = f"{r.ratio:.3g}" + ("*" if r.sigma_stated is None else "")
+        stated, ratio, verdict = row_cells(r)
         q = f"{r.q:.3g}/{r.q_99:.3g}" if r.q_lags else "-"
-        verdict = "explained" if r.explained else "NOT EXPLAINED"
-        if r.n == 0:
-            verdict = "no prediction"
-        elif r.coloured and r.explained:
-            verdict += " (coloured)"
+        verdict = "no prediction" if r.n == 0 else verdict
         lines.append(
             f"{r.label:<{w}}  {r.n:>6d}  {r.rms:>10.3g}  {stated:>10}  {ratio:>10}  "
             f"{r.r2:>8.3g}  {r.tic:>6.2g}  {r.lag1:>6.2f}  {q:>15}  {verdict}"
